@@ -1,0 +1,264 @@
+"""Policy networks (flax.linen): the 2x40 MLP and the conv + spatial-softmax net.
+
+Every network maps ONE observation to the mean action; callers ``jax.vmap``.
+
+Parameters of a policy are a :class:`PolicyParams` pytree: the flax variables
+``net`` plus an observation normaliser ``obs_norm`` (:class:`ObsNormalizer`).
+The normaliser is not trained: :func:`trainable_mask` marks it frozen, the
+S-step (``s3g_jax.policy.distill``) neither updates nor weight-decays it, and
+``apply_fn`` stops gradients through it. As in the original code it is computed
+once, at the first S-step, with :func:`fit_obs_normalizer`
+(scale = 1 / max(std, 1e-3), bias = -mean * scale), and for the image policy it
+acts on the robot-state part only.
+
+Initialisation follows the original: weights N(0, 0.01^2), biases 0, so a fresh
+policy outputs nearly zero actions.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Callable, NamedTuple, Sequence
+
+import chex
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+Array = jax.Array
+PyTree = Any
+
+
+def _normal(std: float):
+    return nn.initializers.normal(stddev=std)
+
+
+# ----------------------------------------------------------------------------------------
+# Building blocks
+# ----------------------------------------------------------------------------------------
+
+
+class MLP(nn.Module):
+    """ReLU hidden layers, linear output: [..., dIn] -> [..., out_dim].
+
+    Attributes:
+      out_dim: output size (dU for a policy).
+      hidden: widths of the ReLU layers (paper: (40, 40) for the state-based tasks).
+      init_std: std of the normal weight initialiser (original: 0.01); biases start at 0.
+    """
+
+    out_dim: int
+    hidden: Sequence[int] = (40, 40)
+    init_std: float = 0.01
+
+    @nn.compact
+    def __call__(self, x: Array) -> Array:
+        h = jnp.asarray(x, jnp.float32)
+        for i, width in enumerate(self.hidden):
+            h = nn.Dense(width, kernel_init=_normal(self.init_std),
+                         bias_init=nn.initializers.zeros, name=f"hidden_{i}")(h)
+            h = nn.relu(h)
+        return nn.Dense(self.out_dim, kernel_init=_normal(self.init_std),
+                        bias_init=nn.initializers.zeros, name="out")(h)
+
+
+def spatial_softmax(feature_map: Array) -> Array:
+    """Spatial-softmax feature points (Levine et al. 2016), temperature 1.
+
+    For each channel c, a softmax over the H*W positions gives a distribution whose
+    expected image coordinates are returned:
+      x_c = sum_ij p_c(i, j) (j - W/2) / W   (column, horizontal axis)
+      y_c = sum_ij p_c(i, j) (i - H/2) / H   (row, vertical axis)
+    both in [-0.5, 0.5).
+
+    Args:
+      feature_map: [H, W, C].
+    Returns:
+      [2C] ordered (x_1, y_1, x_2, y_2, ...).
+    """
+    chex.assert_rank(feature_map, 3)
+    H, W, C = feature_map.shape
+    logits = jnp.reshape(jnp.moveaxis(feature_map, -1, 0), (C, H * W))
+    p = jax.nn.softmax(logits, axis=-1).reshape(C, H, W)
+    col = (jnp.arange(W, dtype=jnp.float32) - W / 2.0) / W
+    row = (jnp.arange(H, dtype=jnp.float32) - H / 2.0) / H
+    ex = jnp.einsum("chw,w->c", p, col)
+    ey = jnp.einsum("chw,h->c", p, row)
+    return jnp.stack([ex, ey], axis=-1).reshape(2 * C)
+
+
+def as_float_image(image: Array) -> Array:
+    """uint8 images are scaled to [0, 1]; float images are passed through as float32."""
+    if jnp.issubdtype(image.dtype, jnp.integer):
+        return image.astype(jnp.float32) / 255.0
+    return image.astype(jnp.float32)
+
+
+class ConvTrunk(nn.Module):
+    """Conv feature-point encoder: image [H, W, 3] -> [2 * num_filters[-1]] feature points.
+
+    conv1 5x5 stride 2 SAME ReLU (64x80 -> 32x40), conv2 and conv3 5x5 stride 1 SAME
+    ReLU, then :func:`spatial_softmax`. 15 filters each gives 30 feature points.
+    Weights N(0, init_std^2), biases 0 (original).
+    """
+
+    num_filters: Sequence[int] = (15, 15, 15)
+    kernel_size: int = 5
+    init_std: float = 0.01
+
+    @nn.compact
+    def __call__(self, image: Array) -> Array:
+        h = as_float_image(image)
+        for i, f in enumerate(self.num_filters):
+            h = nn.Conv(f, (self.kernel_size, self.kernel_size),
+                        strides=(2, 2) if i == 0 else (1, 1), padding="SAME",
+                        kernel_init=_normal(self.init_std),
+                        bias_init=nn.initializers.zeros, name=f"conv{i + 1}")(h)
+            h = nn.relu(h)
+        return spatial_softmax(h)
+
+
+class ConvPolicy(nn.Module):
+    """The image policy (reference section 5): conv trunk + fully connected head.
+
+    Input: one observation {"image": [64, 80, 3] float in [0, 1] or uint8, "state": [10]}.
+    mean = head([state, feature_points]) with head = ReLU layers ``hidden`` -> linear
+    out_dim. The paper says 3 fully connected layers of 20 (the default); the original
+    code had 2 ReLU layers of 20 and a linear output (``hidden=(20, 20)``).
+
+    ``features(image) -> [30]`` exposes the trunk (call it with
+    ``module.apply(variables, image, method=ConvPolicy.features)`` or via
+    :func:`make_features_fn`), so the reward net and S3G can reuse the conv features.
+    The trunk's parameters live under ``params["trunk"]``.
+    """
+
+    out_dim: int
+    hidden: Sequence[int] = (20, 20, 20)
+    num_filters: Sequence[int] = (15, 15, 15)
+    init_std: float = 0.01
+
+    def setup(self):
+        self.trunk = ConvTrunk(num_filters=self.num_filters, init_std=self.init_std)
+        self.head = MLP(self.out_dim, hidden=self.hidden, init_std=self.init_std)
+
+    def features(self, image: Array) -> Array:
+        return self.trunk(image)
+
+    def __call__(self, obs: dict) -> Array:
+        feats = self.trunk(obs["image"])
+        state = jnp.asarray(obs["state"], jnp.float32)
+        return self.head(jnp.concatenate([state, feats], axis=-1))
+
+
+# ----------------------------------------------------------------------------------------
+# Observation normaliser and parameter containers
+# ----------------------------------------------------------------------------------------
+
+
+class ObsNormalizer(NamedTuple):
+    """obs_n = obs * scale + bias (elementwise). scale, bias: [dO] (robot-state dims)."""
+
+    scale: Array
+    bias: Array
+
+
+class PolicyParams(NamedTuple):
+    """A policy's parameters: flax variables ``net`` and the (frozen) ``obs_norm``."""
+
+    net: PyTree
+    obs_norm: ObsNormalizer
+
+
+def identity_normalizer(dim: int) -> ObsNormalizer:
+    return ObsNormalizer(jnp.ones((dim,), jnp.float32), jnp.zeros((dim,), jnp.float32))
+
+
+def fit_obs_normalizer(obs: Array, min_std: float = 1e-3) -> ObsNormalizer:
+    """Normaliser from a batch of flat observations (original, computed once).
+
+    Args:
+      obs: [B, dO] (for the image policy: the "state" entries only).
+    Returns:
+      ObsNormalizer with scale = 1 / max(std, min_std), bias = -mean * scale, each [dO].
+    """
+    chex.assert_rank(obs, 2)
+    obs = jnp.asarray(obs, jnp.float32)
+    scale = 1.0 / jnp.maximum(jnp.std(obs, axis=0), min_std)
+    bias = -jnp.mean(obs, axis=0) * scale
+    return ObsNormalizer(scale, bias)
+
+
+def normalize_obs(norm: ObsNormalizer, obs: PyTree) -> PyTree:
+    """Apply ``norm`` to a flat observation [dO] or to the "state" of a dict observation."""
+    norm = jax.lax.stop_gradient(norm)
+    if isinstance(obs, dict):
+        out = dict(obs)
+        out["state"] = jnp.asarray(obs["state"], jnp.float32) * norm.scale + norm.bias
+        return out
+    return jnp.asarray(obs, jnp.float32) * norm.scale + norm.bias
+
+
+def _state_dim(example_obs: PyTree) -> int:
+    if isinstance(example_obs, dict):
+        return example_obs["state"].shape[-1]
+    return example_obs.shape[-1]
+
+
+def init_policy(module: nn.Module, key: Array, example_obs: PyTree,
+                obs_norm: ObsNormalizer | None = None) -> PolicyParams:
+    """Initialise a policy from ONE example observation (flat [dO] or an image dict)."""
+    net = module.init(key, example_obs)
+    if obs_norm is None:
+        obs_norm = identity_normalizer(_state_dim(example_obs))
+    return PolicyParams(net, obs_norm)
+
+
+@dataclasses.dataclass(frozen=True)
+class PolicyApply:
+    """apply_fn(params: PolicyParams, obs) -> mean [dU], for ONE observation.
+
+    A hashable callable (equal for equal modules), so it can be a static argument of
+    ``jax.jit`` and the static ``apply_fn`` field of ``types.NetworkPolicy``.
+    """
+
+    module: nn.Module
+
+    def __call__(self, params: PolicyParams, obs: PyTree) -> Array:
+        return self.module.apply(params.net, normalize_obs(params.obs_norm, obs))
+
+
+def make_policy_apply(module: nn.Module) -> Callable[[PolicyParams, PyTree], Array]:
+    """The ``apply_fn(params, obs) -> mean`` of ``module`` (obs normalised first)."""
+    return PolicyApply(module)
+
+
+@dataclasses.dataclass(frozen=True)
+class FeaturesApply:
+    """features(params, image [H, W, 3]) -> [2 * filters] of a :class:`ConvPolicy`."""
+
+    module: nn.Module
+
+    def __call__(self, params: PyTree, image: Array) -> Array:
+        net = params.net if isinstance(params, PolicyParams) else params
+        return self.module.apply(net, image, method=type(self.module).features)
+
+
+def make_features_fn(module: ConvPolicy) -> Callable[[PyTree, Array], Array]:
+    """``features(params, image) -> [30]``; params: PolicyParams or raw flax variables."""
+    return FeaturesApply(module)
+
+
+def trainable_mask(params: PyTree, frozen: Sequence[str] = ()) -> PyTree:
+    """Bool pytree like ``params``: False for ObsNormalizer leaves and for every leaf
+    under a flax submodule whose name is in ``frozen`` (e.g. ``("trunk",)`` for the
+    original's FC-only S-step steps), True elsewhere."""
+    frozen = tuple(frozen)
+
+    def mark(path, node):
+        if isinstance(node, ObsNormalizer):
+            return jax.tree.map(lambda _: False, node)
+        names = {getattr(p, "key", getattr(p, "name", None)) for p in path}
+        return not any(n in names for n in frozen)
+
+    return jax.tree_util.tree_map_with_path(
+        mark, params, is_leaf=lambda n: isinstance(n, ObsNormalizer))

@@ -1,0 +1,210 @@
+"""The learned cost (reference 4.11.2).
+
+  phi(o)  = W3 relu(W2 relu(W1 o + b1) + b2) + b3        (42 units each, linear last layer)
+  c(o, u) = ||A phi(o) + b||^2 + sum_j wu_j u_j^2        (wu fixed, not learned)
+  C(tau)  = sum_t c(o_t, u_t)
+
+ONE definition of the trajectory cost is used everywhere: the IOC loss, the reward
+regression, and the per-step cost handed to the trajectory optimiser all use c as
+written above, with no factor 0.5 (the original halved C in its IOC loss but not in
+its iLQR cost value; see docs/fidelity.md).
+
+Initialisation: W's N(0, 0.01^2), biases 0 (original); A = identity and b = 0, so a
+fresh cost is ||phi(o)||^2 + action term (the reference does not pin A's
+initialiser; identity keeps the quadratic form well conditioned from the start).
+
+Observations are flat vectors [dO]. For the vision task the caller either passes
+[robot state, 30 frozen conv feature points] to :class:`CostNet` (what the original
+ran), or uses :class:`VisionCostNet`, which embeds the policy's conv trunk
+(``networks.ConvTrunk``, parameters under ``params["trunk"]``), can be initialised from
+a trained ConvPolicy (:func:`init_trunk_from_policy`) and fine-tunes it only when
+``train_conv`` is True.
+
+Functions over parameters come from :func:`make_cost_fns` (a hashable :class:`CostFns`):
+``step_cost(params, o, u)``, ``quadratic_part(params, o)``, ``trajectory_cost(params, o, u)``,
+``features(params, o)``; ``params`` are the module's flax variables.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Sequence
+
+import chex
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from s3g_jax.policy.networks import ConvTrunk, PolicyParams
+
+Array = jax.Array
+PyTree = Any
+
+
+class _Quadratic(nn.Module):
+    """q(phi) = ||A phi + b||^2 with A initialised to identity and b to 0."""
+
+    dim: int
+
+    @nn.compact
+    def __call__(self, phi: Array) -> Array:
+        A = self.param("A", lambda key, shape: jnp.eye(shape[0], dtype=jnp.float32),
+                       (self.dim, self.dim))
+        b = self.param("b", nn.initializers.zeros, (self.dim,))
+        z = A @ phi + b
+        return jnp.sum(jnp.square(z))
+
+
+class _FeatureMLP(nn.Module):
+    hidden: Sequence[int]
+    feature_dim: int
+    init_std: float
+
+    @nn.compact
+    def __call__(self, o: Array) -> Array:
+        h = jnp.asarray(o, jnp.float32)
+        for i, width in enumerate(self.hidden):
+            h = nn.relu(nn.Dense(width, kernel_init=nn.initializers.normal(self.init_std),
+                                 bias_init=nn.initializers.zeros, name=f"hidden_{i}")(h))
+        return nn.Dense(self.feature_dim, kernel_init=nn.initializers.normal(self.init_std),
+                        bias_init=nn.initializers.zeros, name="feat")(h)
+
+
+def _freeze_wu(module: nn.Module) -> None:
+    # Store wu as a tuple of floats so the module stays hashable (jit static args).
+    object.__setattr__(module, "wu", tuple(float(w) for w in jnp.ravel(jnp.asarray(module.wu))))
+
+
+def _action_cost(wu: Sequence[float], u: Array) -> Array:
+    wu = jnp.asarray(wu, jnp.float32)
+    chex.assert_shape(u, wu.shape)
+    return jnp.sum(wu * jnp.square(u))
+
+
+class CostNet(nn.Module):
+    """Cost on ONE flat observation o [dO] and action u [dU].
+
+    Attributes:
+      wu: tuple of dU fixed action weights (pass as a keyword).
+      hidden: ReLU widths of phi (original (42, 42)).
+      feature_dim: size of phi and of the quadratic form (original 42).
+      init_std: std of the weight initialiser (original 0.01).
+    Methods (via ``module.apply(variables, ..., method=...)``): ``__call__(o, u)`` -> c,
+    ``quadratic(o)`` -> ||A phi + b||^2, ``features(o)`` -> phi [feature_dim].
+    """
+
+    wu: Sequence[float]
+    hidden: Sequence[int] = (42, 42)
+    feature_dim: int = 42
+    init_std: float = 0.01
+
+    def __post_init__(self):
+        _freeze_wu(self)
+        super().__post_init__()
+
+    def setup(self):
+        self.phi = _FeatureMLP(tuple(self.hidden), self.feature_dim, self.init_std)
+        self.quad = _Quadratic(self.feature_dim)
+
+    def features(self, o: Array) -> Array:
+        return self.phi(o)
+
+    def quadratic(self, o: Array) -> Array:
+        return self.quad(self.phi(o))
+
+    def __call__(self, o: Array, u: Array) -> Array:
+        return self.quadratic(o) + _action_cost(self.wu, u)
+
+
+class VisionCostNet(nn.Module):
+    """Cost on ONE image observation {"image": [H, W, 3], "state": [dS]} and action u.
+
+    phi is applied to [state, trunk(image)] (trunk = the ConvPolicy's conv layers +
+    spatial softmax). With ``train_conv`` False the trunk's output is wrapped in
+    ``stop_gradient``, so the conv parameters receive zero gradients (frozen features);
+    with True the features are fine-tuned end-to-end by the IOC objective.
+    """
+
+    wu: Sequence[float]
+    hidden: Sequence[int] = (42, 42)
+    feature_dim: int = 42
+    num_filters: Sequence[int] = (15, 15, 15)
+    init_std: float = 0.01
+    train_conv: bool = False
+
+    def __post_init__(self):
+        _freeze_wu(self)
+        super().__post_init__()
+
+    def setup(self):
+        self.trunk = ConvTrunk(num_filters=tuple(self.num_filters), init_std=self.init_std)
+        self.phi = _FeatureMLP(tuple(self.hidden), self.feature_dim, self.init_std)
+        self.quad = _Quadratic(self.feature_dim)
+
+    def features(self, o: dict) -> Array:
+        img_feats = self.trunk(o["image"])
+        if not self.train_conv:
+            img_feats = jax.lax.stop_gradient(img_feats)
+        state = jnp.asarray(o["state"], jnp.float32)
+        return self.phi(jnp.concatenate([state, img_feats], axis=-1))
+
+    def quadratic(self, o: dict) -> Array:
+        return self.quad(self.features(o))
+
+    def __call__(self, o: dict, u: Array) -> Array:
+        return self.quadratic(o) + _action_cost(self.wu, u)
+
+
+def init_trunk_from_policy(cost_params: PyTree, policy_params: PyTree) -> PyTree:
+    """Copy a trained ConvPolicy's conv trunk into VisionCostNet variables.
+
+    Args:
+      cost_params: VisionCostNet variables ({"params": {"trunk": ..., ...}}).
+      policy_params: ConvPolicy ``PolicyParams`` or its raw flax variables.
+    """
+    net = policy_params.net if isinstance(policy_params, PolicyParams) else policy_params
+    inner = dict(cost_params["params"])
+    inner["trunk"] = net["params"]["trunk"]
+    out = dict(cost_params)
+    out["params"] = inner
+    return out
+
+
+def init_cost(module: nn.Module, key: Array, example_obs: PyTree, example_u: Array) -> PyTree:
+    """Flax variables of a cost module from ONE example (o, u)."""
+    return module.init(key, example_obs, example_u)
+
+
+@dataclasses.dataclass(frozen=True)
+class CostFns:
+    """Pure functions of a cost module's parameters (hashable: a valid jit static arg)."""
+
+    module: nn.Module
+
+    def step_cost(self, params: PyTree, o: PyTree, u: Array) -> Array:
+        """c(o, u) for ONE step: o [dO] (or an image dict), u [dU] -> scalar."""
+        return self.module.apply(params, o, u)
+
+    def quadratic_part(self, params: PyTree, o: PyTree) -> Array:
+        """||A phi(o) + b||^2 for ONE step (the monotonic regulariser's quantity)."""
+        return self.module.apply(params, o, method=type(self.module).quadratic)
+
+    def features(self, params: PyTree, o: PyTree) -> Array:
+        """phi(o) [feature_dim] for ONE step."""
+        return self.module.apply(params, o, method=type(self.module).features)
+
+    def step_costs(self, params: PyTree, o: PyTree, u: Array) -> Array:
+        """Per-step costs of one trajectory: o [T, ...], u [T, dU] -> [T]."""
+        return jax.vmap(self.step_cost, in_axes=(None, 0, 0))(params, o, u)
+
+    def quadratic_parts(self, params: PyTree, o: PyTree) -> Array:
+        """Per-step quadratic parts of one trajectory: o [T, ...] -> [T]."""
+        return jax.vmap(self.quadratic_part, in_axes=(None, 0))(params, o)
+
+    def trajectory_cost(self, params: PyTree, o: PyTree, u: Array) -> Array:
+        """C(tau) = sum_t c(o_t, u_t) (no 0.5): o [T, ...], u [T, dU] -> scalar."""
+        return jnp.sum(self.step_costs(params, o, u))
+
+
+def make_cost_fns(module: nn.Module) -> CostFns:
+    return CostFns(module)
