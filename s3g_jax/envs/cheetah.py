@@ -161,7 +161,8 @@ def make_cheetah_jump(tuned: bool = True) -> Task:
         splits={
             "labeled": {"wall_height": np.array([0.2])},
             "unlabeled": {"wall_height": np.array([0.5])},
-            "test": {"wall_height": np.array([0.0, 0.2, 0.4, 0.6, 0.8, 1.0, 1.2])},
+            # The original sweep 0.0..1.2 (step 0.2) plus the unlabeled 0.5, so it is a superset of both.
+            "test": {"wall_height": np.array([0.0, 0.2, 0.4, 0.5, 0.6, 0.8, 1.0, 1.2])},
         },
         param_bounds={"wall_height": (0.0, 1.2)},
         param_fields=param_fields,

@@ -34,6 +34,7 @@ import chex
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from s3g_jax.policy.networks import ConvTrunk, PolicyParams
 
@@ -72,7 +73,7 @@ class _FeatureMLP(nn.Module):
 
 def _freeze_wu(module: nn.Module) -> None:
     # Store wu as a tuple of floats so the module stays hashable (jit static args).
-    object.__setattr__(module, "wu", tuple(float(w) for w in jnp.ravel(jnp.asarray(module.wu))))
+    object.__setattr__(module, "wu", tuple(float(w) for w in np.ravel(np.asarray(module.wu, np.float64))))
 
 
 def _action_cost(wu: Sequence[float], u: Array) -> Array:

@@ -1,0 +1,223 @@
+"""Time-varying linear-Gaussian dynamics fitted from samples with a GMM normal-inverse-Wishart prior.
+
+Reference 4.7. Per condition one ``DynamicsPrior`` is carried across iterations:
+
+1. ``update_prior``: append the new trajectories to a fixed-capacity buffer (the last ``capacity``
+   trajectories are kept; empty slots have weight 0), build the points [x_t, u_t, x_{t+1}] for
+   t = 0..T-2 of every stored trajectory and run EM (warm start from the previous mixture when it exists
+   and has the requested number of clusters, else a fresh random-assignment init).
+2. ``fit``: for every step t (``vmap`` over t) the NIW posterior of the N current points
+   [x_t, u_t, x_{t+1}] (weights 1/N): empirical mean mu and biased covariance E;
+   Sigma = (N E + Phi + N m / (N + m) (mu - mu0)(mu - mu0)^T) / (N + n0), symmetrised, plus a diagonal
+   ridge ``regularization * I`` on the (x, u) block; conditioning gives
+   F_t = Sigma_{x', xu} Sigma_{xu, xu}^-1, f_t = mu_x' - F_t mu_xu,
+   cov_t = Sigma_{x'x'} - F_t Sigma_{xu, xu} F_t^T (symmetrised, eigenvalues floored so it is SPD).
+   Without a prior it is the ridge regression Sigma = E. The last step's F, f are zero (its cov repeats
+   step T-2 so every cov is SPD).
+3. Initial state: x0_mean = mean x_0; x0_cov = diag(max(var x_0, initial_state_var)), plus, with a prior,
+   Phi0 + N m0 / (N + m0) (x0_mean - mu0')(x0_mean - mu0')^T / (N + n0) with mu0' and diag(var) of x_0
+   over the buffer, Phi0 = diag(var) m0 and m0 = n0 = dX * strength (Phi0 without the 1/(N + n0) factor,
+   as the original).
+
+Shapes: N samples, T steps, dX, dU; D = 2 dX + dU. Leading condition axes come from ``vmap``.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple, Optional
+
+import chex
+import jax
+import jax.numpy as jnp
+from jax.scipy.linalg import cho_solve
+
+from s3g_jax.control import gmm as gmm_lib
+from s3g_jax.types import LinearDynamics
+
+Array = jax.Array
+
+DEFAULT_CAPACITY = 19
+"""Trajectories kept by the prior's buffer: the original keeps max_samples - 1 = 19."""
+
+
+class DynamicsPrior(NamedTuple):
+    """What the dynamics prior carries across iterations (one condition).
+
+    gmm: mixture over points [x_t, u_t, x_{t+1}] (K clusters, D = 2 dX + dU);
+    n_init: scalar, number of points the mixture was (freshly) initialised on;
+    x0_mean: [dX] and x0_var: [dX], mean and (biased) variance of x_0 over the buffer;
+    buffer_x: [B, T, dX]; buffer_u: [B, T, dU]; buffer_weight: [B] (1 stored trajectory, 0 empty slot),
+    newest trajectories last.
+    """
+
+    gmm: gmm_lib.GMM
+    n_init: Array
+    x0_mean: Array
+    x0_var: Array
+    buffer_x: Array
+    buffer_u: Array
+    buffer_weight: Array
+
+
+def default_num_clusters(num_trajectories: int, T: int, min_samples_per_cluster: int = 20,
+                 max_clusters: int = 50) -> int:
+    """The original's cluster count max(2, min(max_clusters, floor(N (T-1) / min_samples_per_cluster)))."""
+    return max(2, min(max_clusters, (num_trajectories * (T - 1)) // min_samples_per_cluster))
+
+
+def transition_points(x: Array, u: Array) -> Array:
+    """Points [x_t, u_t, x_{t+1}] for t = 0..T-2. x: [N, T, dX]; u: [N, T, dU] -> [N, T-1, 2 dX + dU]."""
+    chex.assert_rank([x, u], 3)
+    return jnp.concatenate([x[:, :-1], u[:, :-1], x[:, 1:]], axis=-1)
+
+
+def update_prior(prior: Optional[DynamicsPrior], key: Array, x: Array, u: Array, num_clusters: int,
+                 num_iters: int, capacity: int = DEFAULT_CAPACITY) -> DynamicsPrior:
+    """Add this iteration's trajectories to the prior and refit its mixture by EM.
+
+    prior: the previous ``DynamicsPrior`` or None (first iteration); key: PRNG key (used only for a fresh
+    init); x: [N, T, dX]; u: [N, T, dU]; num_clusters: K (static); num_iters: EM iterations (static);
+    capacity: buffer size B (static; ignored when ``prior`` is given, whose buffer fixes it).
+    """
+    chex.assert_rank([x, u], 3)
+    chex.assert_equal_shape_prefix([x, u], 2)
+    n, t_len, _ = x.shape
+    dtype = x.dtype
+    k = int(num_clusters)
+    if prior is None:
+        b = int(capacity)
+        buf_x = jnp.zeros((b,) + x.shape[1:], dtype)
+        buf_u = jnp.zeros((b,) + u.shape[1:], dtype)
+        buf_w = jnp.zeros((b,), dtype)
+    else:
+        buf_x, buf_u, buf_w = prior.buffer_x, prior.buffer_u, prior.buffer_weight
+        b = buf_x.shape[0]
+        chex.assert_shape(buf_x, (b,) + x.shape[1:])
+        chex.assert_shape(buf_u, (b,) + u.shape[1:])
+    buf_x = jnp.concatenate([buf_x, x], axis=0)[-b:]
+    buf_u = jnp.concatenate([buf_u, u], axis=0)[-b:]
+    buf_w = jnp.concatenate([buf_w, jnp.ones((n,), dtype)], axis=0)[-b:]
+
+    points = transition_points(buf_x, buf_u).reshape(b * (t_len - 1), -1)
+    point_w = jnp.repeat(buf_w, t_len - 1)
+    if prior is None or prior.gmm.mu.shape[0] != k:
+        gmm0 = gmm_lib.init(key, points, k, point_w)
+        n_init = jnp.sum(point_w)
+    else:
+        gmm0 = prior.gmm
+        n_init = jnp.asarray(prior.n_init, dtype)
+    mixture, _ = gmm_lib.fit(points, gmm0, num_iters, point_w)
+
+    total = jnp.maximum(jnp.sum(buf_w), 1.0)
+    x0 = buf_x[:, 0]
+    x0_mean = jnp.sum(buf_w[:, None] * x0, axis=0) / total
+    x0_var = jnp.sum(buf_w[:, None] * (x0 - x0_mean) ** 2, axis=0) / total
+    return DynamicsPrior(mixture, n_init, x0_mean, x0_var, buf_x, buf_u, buf_w)
+
+
+def _sym(a: Array) -> Array:
+    return 0.5 * (a + jnp.swapaxes(a, -1, -2))
+
+
+def _spd_cholesky(a: Array) -> Array:
+    """Lower Cholesky factor of an SPD matrix, with a jittered retry if float rounding breaks it."""
+    d = a.shape[-1]
+    eye = jnp.eye(d, dtype=a.dtype)
+    scale = jnp.maximum(jnp.abs(jnp.trace(a)) / d, jnp.finfo(a.dtype).tiny)
+    chol = jnp.linalg.cholesky(a)
+    for rel in (1e-6, 1e-3):  # static unrolled retries
+        retry = jnp.linalg.cholesky(a + rel * scale * eye)
+        chol = jnp.where(jnp.all(jnp.isfinite(chol)), chol, retry)
+    return chol
+
+
+def _floor_eigenvalues(a: Array, scale: Array, rel: float = 1e-6) -> Array:
+    """Symmetric ``a`` with eigenvalues floored at rel * scale (+ a tiny absolute floor)."""
+    evals, evecs = jnp.linalg.eigh(_sym(a))
+    floor = rel * jnp.abs(scale) + 1e-12
+    evals = jnp.maximum(evals, floor)
+    return _sym((evecs * evals[None, :]) @ evecs.T)
+
+
+def condition(mu: Array, sigma: Array, dxu: int) -> tuple[Array, Array, Array]:
+    """Linear-Gaussian conditional of the last block given the first ``dxu`` entries of a joint Gaussian.
+
+    mu: [dxu + dY]; sigma: [dxu + dY, dxu + dY]. Returns (F [dY, dxu], f [dY], cov [dY, dY] SPD).
+    """
+    s_aa = sigma[:dxu, :dxu]
+    s_ab = sigma[:dxu, dxu:]
+    s_bb = sigma[dxu:, dxu:]
+    chol = _spd_cholesky(s_aa)
+    fmat = cho_solve((chol, True), s_ab).T  # [dY, dxu]
+    fvec = mu[dxu:] - fmat @ mu[:dxu]
+    cov = s_bb - fmat @ s_aa @ fmat.T
+    dy = s_bb.shape[0]
+    cov = _floor_eigenvalues(cov, jnp.trace(s_bb) / dy)
+    return fmat, fvec, cov
+
+
+def posterior(points: Array, mu0: Optional[Array] = None, phi: Optional[Array] = None, m=None,
+              n0=None) -> tuple[Array, Array]:
+    """NIW posterior (MAP) mean and covariance of equally weighted points (reference 4.7 step 4).
+
+    points: [N, D]; mu0: [D]; phi: [D, D]; m, n0: scalars. Without a prior (mu0 None) it returns the
+    empirical mean and the biased empirical covariance. Returns (mu [D], sigma [D, D]), symmetrised.
+    """
+    chex.assert_rank(points, 2)
+    n = points.shape[0]
+    mu = jnp.mean(points, axis=0)
+    diff = points - mu
+    emp = _sym(diff.T @ diff / n)
+    if mu0 is None:
+        return mu, emp
+    dm = mu - mu0
+    sigma = (n * emp + phi + (n * m / (n + m)) * jnp.outer(dm, dm)) / (n + n0)
+    return mu, _sym(sigma)
+
+
+def fit(x: Array, u: Array, prior: Optional[DynamicsPrior] = None, regularization: float = 1e-6,
+        strength: float = 1.0, initial_state_var: float = 1e-6) -> LinearDynamics:
+    """Fit time-varying linear-Gaussian dynamics to N trajectories of one condition.
+
+    x: [N, T, dX]; u: [N, T, dU]; prior: a ``DynamicsPrior`` (updated with these samples first, as the
+    original does) or None for ridge regression; regularization: diagonal ridge on the (x, u) block of
+    the joint covariance; strength: multiplier of the prior's m and n0 (and of m0 = n0 = dX for x_0);
+    initial_state_var: floor of the per-dimension variance of x_0.
+    Returns ``LinearDynamics`` with F [T, dX, dX+dU], f [T, dX], cov [T, dX, dX] (last step F = f = 0),
+    x0_mean [dX], x0_cov [dX, dX].
+    """
+    chex.assert_rank([x, u], 3)
+    chex.assert_equal_shape_prefix([x, u], 2)
+    n, t_len, dx = x.shape
+    du = u.shape[-1]
+    dxu = dx + du
+    dtype = x.dtype
+    if t_len < 2:
+        raise ValueError("dynamics.fit needs T >= 2")
+    pts = jnp.swapaxes(transition_points(x, u), 0, 1)  # [T-1, N, D]
+    ridge = jnp.zeros((dxu + dx,), dtype).at[:dxu].set(regularization)
+
+    def one_step(p):
+        if prior is None:
+            mu, sigma = posterior(p)
+        else:
+            mu0, phi, m, n0 = gmm_lib.inference(prior.gmm, p, prior.n_init, strength)
+            mu, sigma = posterior(p, mu0, phi, m, n0)
+        sigma = sigma + jnp.diag(ridge)
+        return condition(mu, sigma, dxu)
+
+    fmat, fvec, cov = jax.vmap(one_step)(pts)
+    fmat = jnp.concatenate([fmat, jnp.zeros((1, dx, dxu), dtype)], axis=0)
+    fvec = jnp.concatenate([fvec, jnp.zeros((1, dx), dtype)], axis=0)
+    cov = jnp.concatenate([cov, cov[-1:]], axis=0)
+
+    x0 = x[:, 0]
+    x0_mean = jnp.mean(x0, axis=0)
+    x0_cov = jnp.diag(jnp.maximum(jnp.var(x0, axis=0), initial_state_var))
+    if prior is not None:
+        m0 = dx * strength
+        n0 = dx * strength
+        phi0 = jnp.diag(prior.x0_var) * m0
+        dm = x0_mean - prior.x0_mean
+        x0_cov = x0_cov + phi0 + (n * m0 / (n + m0)) * jnp.outer(dm, dm) / (n + n0)
+    return LinearDynamics(fmat, fvec, cov, x0_mean, _sym(x0_cov))

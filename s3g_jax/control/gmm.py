@@ -1,0 +1,231 @@
+"""Gaussian mixture model fitted by EM, and the normal-inverse-Wishart prior it yields.
+
+The mixture is the prior of the dynamics fit (reference 4.7) and of the policy linearisation
+(reference 4.8). Everything is a pure function over the ``GMM`` pytree:
+
+- ``init(key, points, K)``: every point gets a uniformly random cluster; mu_k is the mean of its points,
+  Sigma_k = (1/K) sum_{n in k} (x_n - mu_k)(x_n - mu_k)^T + 2e-6 I, equal masses (reference 4.7 step 2).
+- ``fit(points, gmm, num_iters)``: EM from a warm start with a FIXED number of iterations
+  (``lax.scan``): responsibilities per point, masses, weighted means, centred weighted covariances
+  + 1e-6 I; a cluster whose mass drops below 1e-4 / K is refitted with uniform weights over all points.
+- ``inference(gmm, points, n_init)``: the normal-inverse-Wishart hyperparameters (mu0, Phi, m, n0) for a
+  batch of query points (reference 4.7 step 3).
+
+Shapes: P points of dimension D, K clusters (a static Python int). Optional per-point ``weights`` [P]
+(non-negative; 0 marks padding, for example the empty slots of a fixed-capacity buffer) scale each point's
+contribution; ``None`` means all ones.
+
+Numerics: covariances are accumulated from centred differences (never as E[x x^T] - mu mu^T), and every
+stored covariance carries, besides the absolute ridge, a jitter of D * eps(dtype) * mean(diag(Sigma))
+(about 1e-14 relative in float64, a few 1e-6 relative in float32 for D ~ 40) so that the Cholesky
+factorisations of the E-step stay defined for degenerate (low-rank) clusters. A Cholesky that still fails
+falls back to a jittered one, so no NaN can enter the log-likelihoods.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple, Optional
+
+import chex
+import jax
+import jax.numpy as jnp
+from jax.scipy.linalg import solve_triangular
+
+Array = jax.Array
+
+INIT_RIDGE = 2e-6
+"""Absolute ridge on the covariances of a fresh initialisation."""
+EM_RIDGE = 1e-6
+"""Absolute ridge on the covariances after each M-step."""
+SMALL_MASS = 1e-4
+"""A cluster with mass below SMALL_MASS / K is refitted with uniform weights."""
+
+
+class GMM(NamedTuple):
+    """A Gaussian mixture. mu: [K, D]; sigma: [K, D, D] (SPD); logmass: [K] (log mixing weights)."""
+
+    mu: Array
+    sigma: Array
+    logmass: Array
+
+
+def _sym(a: Array) -> Array:
+    return 0.5 * (a + jnp.swapaxes(a, -1, -2))
+
+
+def _point_weights(points: Array, weights: Optional[Array]) -> Array:
+    if weights is None:
+        return jnp.ones(points.shape[:1], points.dtype)
+    chex.assert_shape(weights, points.shape[:1])
+    return jnp.asarray(weights, points.dtype)
+
+
+def _regularize(sigma: Array, ridge: float) -> Array:
+    """sym(sigma) + (ridge + D eps mean(diag sigma)) I over the last two axes."""
+    d = sigma.shape[-1]
+    sigma = _sym(sigma)
+    scale = jnp.mean(jnp.diagonal(sigma, axis1=-2, axis2=-1), axis=-1)
+    jitter = ridge + d * jnp.finfo(sigma.dtype).eps * jnp.abs(scale)
+    return sigma + jitter[..., None, None] * jnp.eye(d, dtype=sigma.dtype)
+
+
+def _safe_cholesky(sigma: Array) -> Array:
+    """Lower Cholesky factor of one SPD matrix [D, D], with a jittered retry if it fails."""
+    d = sigma.shape[-1]
+    eye = jnp.eye(d, dtype=sigma.dtype)
+    chol = jnp.linalg.cholesky(sigma)
+    scale = jnp.maximum(jnp.abs(jnp.trace(sigma)) / d, jnp.finfo(sigma.dtype).tiny)
+    retry = jnp.linalg.cholesky(sigma + (1e-4 * scale + EM_RIDGE) * eye)
+    diag_only = jnp.diag(jnp.sqrt(jnp.abs(jnp.diagonal(sigma)) + 1e-4 * scale + EM_RIDGE))
+    chol = jnp.where(jnp.all(jnp.isfinite(chol)), chol, retry)
+    return jnp.where(jnp.all(jnp.isfinite(chol)), chol, diag_only)
+
+
+def log_joint(gmm: GMM, points: Array) -> Array:
+    """log N(x_n | mu_k, Sigma_k) + log mass_k for every point and cluster.
+
+    gmm: K clusters of dimension D; points: [P, D]. Returns [P, K].
+    """
+    chex.assert_rank(points, 2)
+    k, d = gmm.mu.shape
+    chex.assert_shape(points, (None, d))
+    chol = jax.vmap(_safe_cholesky)(gmm.sigma)  # [K, D, D]
+    logdet = 2.0 * jnp.sum(jnp.log(jnp.diagonal(chol, axis1=-2, axis2=-1)), axis=-1)  # [K]
+    diff = points[None, :, :] - gmm.mu[:, None, :]  # [K, P, D]
+    z = jax.vmap(lambda l, r: solve_triangular(l, r.T, lower=True))(chol, diff)  # [K, D, P]
+    maha = jnp.sum(z * z, axis=1)  # [K, P]
+    logobs = -0.5 * (d * jnp.log(2.0 * jnp.pi) + logdet[:, None] + maha) + gmm.logmass[:, None]
+    return logobs.T
+
+
+def loglik(gmm: GMM, points: Array, weights: Optional[Array] = None) -> Array:
+    """Total (weighted) log-likelihood sum_n w_n log sum_k mass_k N(x_n | mu_k, Sigma_k).
+
+    points: [P, D]; weights: [P] or None. Returns a scalar.
+    """
+    chex.assert_rank(points, 2)
+    w = _point_weights(points, weights)
+    return jnp.sum(w * jax.nn.logsumexp(log_joint(gmm, points), axis=1))
+
+
+def init_from_assignment(points: Array, assignment: Array, num_clusters: int,
+                         weights: Optional[Array] = None) -> GMM:
+    """Mixture from a hard assignment of points to clusters (reference 4.7 step 2).
+
+    points: [P, D]; assignment: [P] int in [0, K); K = num_clusters (static).
+    mu_k = (weighted) mean of the points of cluster k; Sigma_k = (1/K) scatter_k + 2e-6 I; equal masses.
+    An empty cluster (no point, or zero total weight) gets the mean and the (biased) covariance of all
+    points, so it never carries NaN.
+    """
+    chex.assert_rank(points, 2)
+    chex.assert_shape(assignment, points.shape[:1])
+    k = int(num_clusters)
+    p, d = points.shape
+    w = _point_weights(points, weights)
+    onehot = (assignment[:, None] == jnp.arange(k)[None, :]).astype(points.dtype) * w[:, None]  # [P, K]
+    counts = jnp.sum(onehot, axis=0)  # [K]
+    total = jnp.maximum(jnp.sum(w), jnp.finfo(points.dtype).tiny)
+    global_mean = jnp.sum(w[:, None] * points, axis=0) / total
+    gdiff = points - global_mean
+    global_cov = jnp.einsum("n,nd,ne->de", w, gdiff, gdiff) / total
+    empty = counts <= 0
+    mu = (onehot.T @ points) / jnp.where(empty, 1.0, counts)[:, None]
+    mu = jnp.where(empty[:, None], global_mean[None, :], mu)
+    diff = points[None, :, :] - mu[:, None, :]  # [K, P, D]
+    scatter = jnp.einsum("nk,knd,kne->kde", onehot, diff, diff)
+    sigma = jnp.where(empty[:, None, None], global_cov[None], scatter / k)
+    sigma = _regularize(sigma, INIT_RIDGE)
+    logmass = jnp.full((k,), -jnp.log(float(k)), points.dtype)
+    return GMM(mu, sigma, logmass)
+
+
+def init(key: Array, points: Array, num_clusters: int, weights: Optional[Array] = None) -> GMM:
+    """Fresh mixture: uniformly random cluster per point, then ``init_from_assignment``.
+
+    key: PRNG key; points: [P, D]; num_clusters: K (static Python int); weights: [P] or None.
+    The number of points used at init (N_init of ``inference``) is sum(weights) (P without weights).
+    """
+    chex.assert_rank(points, 2)
+    assignment = jax.random.randint(key, points.shape[:1], 0, int(num_clusters))
+    return init_from_assignment(points, assignment, num_clusters, weights)
+
+
+def em_step(gmm: GMM, points: Array, weights: Optional[Array] = None) -> tuple[GMM, Array]:
+    """One EM iteration. Returns (updated mixture, log-likelihood of the INPUT mixture).
+
+    points: [P, D]; weights: [P] or None.
+    """
+    chex.assert_rank(points, 2)
+    k, d = gmm.mu.shape
+    dtype = points.dtype
+    tiny = jnp.finfo(dtype).tiny
+    w = _point_weights(points, weights)
+    total = jnp.maximum(jnp.sum(w), tiny)
+    logobs = log_joint(gmm, points)  # [P, K]
+    ll_n = jax.nn.logsumexp(logobs, axis=1)  # [P]
+    ll = jnp.sum(w * ll_n)
+    resp = jnp.exp(logobs - ll_n[:, None]) * w[:, None]  # [P, K], rows sum to w_n
+    cluster_w = jnp.sum(resp, axis=0)  # [K]
+    mass = cluster_w / total
+    small = mass < SMALL_MASS / k
+    wn = resp / jnp.maximum(cluster_w, tiny)[None, :]
+    wn = jnp.where(small[None, :], (w / total)[:, None], wn)  # [P, K], columns sum to 1
+    mu = wn.T @ points  # [K, D]
+    diff = points[None, :, :] - mu[:, None, :]  # [K, P, D]
+    sigma = jnp.einsum("nk,knd,kne->kde", wn, diff, diff)
+    sigma = _regularize(sigma, EM_RIDGE)
+    logmass = jnp.log(jnp.maximum(mass, tiny))
+    return GMM(mu, sigma, logmass), ll
+
+
+def fit(points: Array, gmm_init: GMM, num_iters: int,
+        weights: Optional[Array] = None) -> tuple[GMM, Array]:
+    """EM with a fixed number of iterations, warm-started from ``gmm_init``.
+
+    points: [P, D]; gmm_init: K clusters of dimension D; num_iters: static int; weights: [P] or None.
+    Returns (mixture after num_iters M-steps, loglik_history [num_iters]) where loglik_history[i] is the
+    (weighted) log-likelihood of the mixture entering iteration i (so [0] is that of ``gmm_init``), the
+    quantity the reference code tests for its early stop.
+    """
+    chex.assert_rank(points, 2)
+    chex.assert_shape(gmm_init.mu, (None, points.shape[1]))
+
+    def body(g, _):
+        return em_step(g, points, weights)
+
+    return jax.lax.scan(body, gmm_init, None, length=int(num_iters))
+
+
+def cluster_weights(gmm: GMM, points: Array) -> Array:
+    """Mean posterior responsibility of each cluster over the query points. points: [N, D] -> [K]."""
+    chex.assert_rank(points, 2)
+    logobs = log_joint(gmm, points)
+    resp = jax.nn.softmax(logobs, axis=1)
+    return jnp.mean(resp, axis=0)
+
+
+def inference(gmm: GMM, points: Array, n_init, strength=1.0, m=1.0,
+              n0=None) -> tuple[Array, Array, Array, Array]:
+    """Normal-inverse-Wishart prior for a batch of query points (reference 4.7 step 3).
+
+    gmm: K clusters of dimension D; points: [N, D]; n_init: number of points the mixture was initialised
+    on (scalar); strength: multiplier of m and n0; m: default 1; n0: default (n_init - 2 - D) / n_init.
+    Weights w_k = mean over the points of their posterior responsibilities;
+    mu0 = sum_k w_k mu_k; Phi = sum_k w_k (Sigma_k + (mu_k - mu0)(mu_k - mu0)^T).
+    Returns (mu0 [D], Phi [D, D], m, n0) with m and n0 multiplied by ``strength`` and Phi multiplied by
+    the resulting m (as the original prior's ``eval`` does), ready for the posterior
+    Sigma = (N E + Phi + N m / (N + m) (mu - mu0)(mu - mu0)^T) / (N + n0).
+    """
+    chex.assert_rank(points, 2)
+    d = points.shape[1]
+    dtype = points.dtype
+    wts = cluster_weights(gmm, points)  # [K]
+    mu0 = wts @ gmm.mu
+    diff = gmm.mu - mu0[None, :]
+    phi = jnp.einsum("k,kde->de", wts, gmm.sigma + diff[:, :, None] * diff[:, None, :])
+    n_init = jnp.asarray(n_init, dtype)
+    if n0 is None:
+        n0 = (n_init - 2.0 - d) / n_init
+    m_eff = jnp.asarray(m, dtype) * strength
+    n0_eff = jnp.asarray(n0, dtype) * strength
+    return mu0, _sym(phi) * m_eff, m_eff, n0_eff

@@ -1,0 +1,113 @@
+"""S-step: LG targets, policy variance, distillation of a linear-Gaussian controller."""
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from s3g_jax.policy import distill as D
+from s3g_jax.policy import networks
+from s3g_jax.types import LinearGaussianPolicy
+
+
+def _random_lg(key, T, dU, dX, scale=0.5):
+    k1, k2, k3 = jax.random.split(key, 3)
+    K = jax.random.normal(k1, (T, dU, dX)) * scale
+    k = jax.random.normal(k2, (T, dU)) * scale
+    A = jax.random.normal(k3, (T, dU, dU)) * 0.3
+    cov = A @ jnp.swapaxes(A, -1, -2) + 0.2 * jnp.eye(dU)
+    return LinearGaussianPolicy(K, k, cov)
+
+
+def test_lg_targets_match_numpy():
+    T, dU, dX, N = 4, 2, 3, 5
+    pol = _random_lg(jax.random.key(0), T, dU, dX)
+    x = jax.random.normal(jax.random.key(1), (N, T, dX))
+    mean, prec = D.lg_targets(pol, x)
+    K, k, cov, xn = map(np.asarray, (pol.K, pol.k, pol.cov, x))
+    for n in range(N):
+        for t in range(T):
+            np.testing.assert_allclose(mean[n, t], K[t] @ xn[n, t] + k[t], rtol=1e-5, atol=1e-5)
+            np.testing.assert_allclose(prec[n, t], np.linalg.inv(cov[t]), rtol=1e-4, atol=1e-4)
+    mj, pj = jax.jit(D.lg_targets)(pol, x)
+    np.testing.assert_allclose(mj, mean, atol=1e-6)
+    # vmap over conditions
+    pols = jax.tree.map(lambda a: jnp.stack([a, 2 * a]), pol)
+    mv, _ = jax.vmap(D.lg_targets)(pols, jnp.stack([x, x]))
+    m2, _ = D.lg_targets(jax.tree.map(lambda a: 2 * a, pol), x)
+    np.testing.assert_allclose(mv[1], m2, atol=1e-5)
+
+
+def test_policy_variance_matches_numpy():
+    rng = np.random.default_rng(0)
+    A = rng.normal(size=(7, 3, 3))
+    prec = (A @ A.transpose(0, 2, 1) + np.eye(3)).astype(np.float32)
+    expected = 1.0 / np.diag(prec.sum(0) / prec.shape[0])
+    np.testing.assert_allclose(D.policy_variance(jnp.asarray(prec)), expected, rtol=1e-5)
+    np.testing.assert_allclose(jax.jit(D.policy_variance)(prec), expected, rtol=1e-5)
+    # any leading axes
+    np.testing.assert_allclose(D.policy_variance(prec.reshape(1, 7, 3, 3)), expected, rtol=1e-5)
+    vm = jax.vmap(D.policy_variance)(jnp.stack([prec, 2 * prec]))
+    np.testing.assert_allclose(vm[1], expected / 2, rtol=1e-5)
+
+
+def test_distill_matches_linear_gaussian_target():
+    T, dU, dX, N = 5, 2, 4, 8
+    pol = _random_lg(jax.random.key(3), T, dU, dX, scale=0.7)
+    # a time-invariant target so a feed-forward policy of x can represent it
+    pol = pol._replace(K=jnp.broadcast_to(pol.K[0], pol.K.shape),
+                       k=jnp.broadcast_to(pol.k[0], pol.k.shape),
+                       cov=jnp.broadcast_to(pol.cov[0], pol.cov.shape))
+    x = jax.random.normal(jax.random.key(4), (N, T, dX))
+    mean, prec = D.lg_targets(pol, x)
+    obs, mean, prec = x.reshape(-1, dX), mean.reshape(-1, dU), prec.reshape(-1, dU, dU)
+
+    mod = networks.MLP(dU)
+    params = networks.init_policy(mod, jax.random.key(5), obs[0])
+    params = params._replace(obs_norm=networks.fit_obs_normalizer(obs))
+    apply = networks.make_policy_apply(mod)
+    opt = D.default_optimizer()
+    opt_state = opt.init(params)
+    loss0, data0 = D.distill_loss(params, apply, obs, mean, prec, 0.0)
+
+    run = jax.jit(functools.partial(D.distill, optimizer=opt, apply_fn=apply, num_steps=1500,
+                                    batch_size=25, weight_decay=1e-5))
+    new_params, _, metrics = run(params, opt_state, obs=obs, target_mean=mean,
+                                 target_prec=prec, key=jax.random.key(6))
+    assert metrics["loss"].shape == (1500,)
+    loss1, data1 = D.distill_loss(new_params, apply, obs, mean, prec, 0.0)
+    assert float(data1) < 0.02 * float(data0), (float(data0), float(data1))
+    pred = jax.vmap(apply, in_axes=(None, 0))(new_params, obs)
+    err = float(jnp.sqrt(jnp.mean(jnp.sum((pred - mean) ** 2, -1))))
+    scale = float(jnp.sqrt(jnp.mean(jnp.sum(mean ** 2, -1))))
+    assert err < 0.15 * scale, (err, scale)
+    # the normaliser is untouched
+    np.testing.assert_array_equal(new_params.obs_norm.scale, params.obs_norm.scale)
+    np.testing.assert_array_equal(new_params.obs_norm.bias, params.obs_norm.bias)
+
+
+def test_distill_loss_and_weight_decay_and_frozen():
+    dO, dU, B = 3, 2, 6
+    mod = networks.MLP(dU, hidden=(5,))
+    params = networks.init_policy(mod, jax.random.key(0), jnp.zeros(dO))
+    apply = networks.make_policy_apply(mod)
+    obs = jax.random.normal(jax.random.key(1), (B, dO))
+    mean = jax.random.normal(jax.random.key(2), (B, dU))
+    A = jax.random.normal(jax.random.key(3), (B, dU, dU))
+    prec = A @ jnp.swapaxes(A, 1, 2) + jnp.eye(dU)
+    total, data = D.distill_loss(params, apply, obs, mean, prec, 0.1)
+    pred = np.asarray(jax.vmap(apply, in_axes=(None, 0))(params, obs))
+    r = np.asarray(mean) - pred
+    expected_data = sum(r[i] @ np.asarray(prec[i]) @ r[i] for i in range(B)) / (2 * B)
+    w2 = sum(float(np.sum(np.asarray(l) ** 2)) for l in jax.tree.leaves(params.net))
+    np.testing.assert_allclose(data, expected_data, rtol=1e-5)
+    np.testing.assert_allclose(total, expected_data + 0.05 * w2, rtol=1e-5)
+    # a frozen subtree does not move
+    mask = networks.trainable_mask(params, frozen=("hidden_0",))
+    opt = D.default_optimizer()
+    new, _, _ = D.distill(params, opt.init(params), opt, apply, obs, mean, prec,
+                          jax.random.key(4), num_steps=5, batch_size=4, trainable=mask)
+    np.testing.assert_array_equal(new.net["params"]["hidden_0"]["kernel"],
+                                  params.net["params"]["hidden_0"]["kernel"])
+    assert not np.allclose(new.net["params"]["out"]["kernel"], params.net["params"]["out"]["kernel"])
