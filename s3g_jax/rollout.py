@@ -18,17 +18,33 @@ backend). The algorithm code cannot tell the backends apart.
 from __future__ import annotations
 
 import functools
-from typing import Union
+from typing import NamedTuple, Union
 
 import chex
 import jax
 import jax.numpy as jnp
 
+from s3g_jax import linalg
 from s3g_jax.envs.base import Task
 from s3g_jax.types import LinearGaussianPolicy, NetworkPolicy, Trajectories
 
-Policy = Union[LinearGaussianPolicy, NetworkPolicy]
 BACKENDS = ("mjx", "native")
+
+
+class SwitchPolicy(NamedTuple):
+    """Either per-MDP LG controllers or a network, chosen by a traced flag.
+
+    MDGPS samples from its LG controllers in the first iteration and from the network
+    afterwards; with this one compiled rollout serves both (no recompilation).
+    lg: LinearGaussianPolicy [M, ...]; net: NetworkPolicy; use_net: bool scalar.
+    """
+
+    lg: LinearGaussianPolicy
+    net: NetworkPolicy
+    use_net: jax.Array
+
+
+Policy = Union[LinearGaussianPolicy, NetworkPolicy, SwitchPolicy]
 
 
 def smooth(noise: jax.Array, sigma: float) -> jax.Array:
@@ -65,7 +81,10 @@ def draw_noise(key: jax.Array, shape, smooth_noise: bool, sigma: float) -> jax.A
 
 
 def _check_policy(task: Task, policy: Policy, M: int) -> None:
-    if isinstance(policy, LinearGaussianPolicy):
+    if isinstance(policy, SwitchPolicy):
+        _check_policy(task, policy.lg, M)
+        _check_policy(task, policy.net, M)
+    elif isinstance(policy, LinearGaussianPolicy):
         chex.assert_shape(policy.K, (M, task.T, task.dU, task.dX))
         chex.assert_shape(policy.k, (M, task.T, task.dU))
         chex.assert_shape(policy.cov, (M, task.T, task.dU, task.dU))
@@ -136,19 +155,34 @@ def _sample(task, params, policy, key, N, labeled, smooth_noise, noise_sigma, no
     noise_bt = jnp.swapaxes(noise.reshape(B, T, dU), 0, 1)  # [T, B, dU]
     keys = jax.random.split(jax.random.fold_in(key, 1), B)
 
-    if isinstance(policy, LinearGaussianPolicy):
-        chol = jnp.linalg.cholesky(policy.cov)  # [M, T, dU, dU]
-        K, k, L = (jnp.swapaxes(rep(a), 0, 1) for a in (policy.K, policy.k, chol))  # [T, B, ...]
+    def lg_actor(lg):
+        chol = linalg.cholesky(lg.cov)  # [M, T, dU, dU]
+        K, k, L = (jnp.swapaxes(rep(a), 0, 1) for a in (lg.K, lg.k, chol))  # [T, B, ...]
 
         def act(t, x, obs, eps):
             del obs
-            return (jnp.einsum("bux,bx->bu", K[t], x) + k[t] + jnp.einsum("buv,bv->bu", L[t], eps))
-    else:
-        std = jnp.sqrt(policy.var)
+            return jnp.einsum("bux,bx->bu", K[t], x) + k[t] + jnp.einsum("buv,bv->bu", L[t], eps)
+
+        return act
+
+    def net_actor(net):
+        std = jnp.sqrt(net.var)
 
         def act(t, x, obs, eps):
             del t, x
-            return jax.vmap(policy.mean)(obs) + std * eps
+            return jax.vmap(net.mean)(obs) + std * eps
+
+        return act
+
+    if isinstance(policy, SwitchPolicy):
+        act_lg, act_net = lg_actor(policy.lg), net_actor(policy.net)
+
+        def act(t, x, obs, eps):
+            return jnp.where(policy.use_net, act_net(t, x, obs, eps), act_lg(t, x, obs, eps))
+    elif isinstance(policy, LinearGaussianPolicy):
+        act = lg_actor(policy)
+    else:
+        act = net_actor(policy)
 
     if backend == "mjx":
         state0 = jax.vmap(task.reset)(flat_params, keys)

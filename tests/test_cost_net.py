@@ -7,17 +7,22 @@ import numpy as np
 from s3g_jax.policy import networks
 from s3g_jax.reward import cost_net as C
 
+
+def _randn(seed, shape):
+    """Test data from NumPy (cheaper than compiling a JAX random op per call)."""
+    return jnp.asarray(np.random.default_rng(seed).normal(size=shape), jnp.float32)
+
 dO, dU, T = 5, 2, 4
 WU = (0.5, 2.0)
 
 
 def _setup(init_std=0.3):
     mod = C.CostNet(wu=WU, init_std=init_std)
-    params = C.init_cost(mod, jax.random.key(0), jnp.zeros(dO), jnp.zeros(dU))
+    params = jax.jit(mod.init)(jax.random.key(0), jnp.zeros(dO), jnp.zeros(dU))
     # perturb A and b away from their identity / zero init
     p = params["params"]
-    p = dict(p, quad={"A": p["quad"]["A"] + 0.2 * jax.random.normal(jax.random.key(1), (42, 42)),
-                      "b": 0.1 * jax.random.normal(jax.random.key(2), (42,))})
+    p = dict(p, quad={"A": p["quad"]["A"] + 0.2 * _randn(1, (42, 42)),
+                      "b": 0.1 * _randn(2, (42,))})
     return mod, {"params": p}, C.make_cost_fns(mod)
 
 
@@ -33,7 +38,7 @@ def _np_cost(params, o, u):
 
 def test_init_structure():
     mod = C.CostNet(wu=WU)
-    params = C.init_cost(mod, jax.random.key(0), jnp.zeros(dO), jnp.zeros(dU))["params"]
+    params = jax.jit(mod.init)(jax.random.key(0), jnp.zeros(dO), jnp.zeros(dU))["params"]
     np.testing.assert_array_equal(params["quad"]["A"], np.eye(42))
     np.testing.assert_array_equal(params["quad"]["b"], np.zeros(42))
     assert params["phi"]["hidden_0"]["kernel"].shape == (dO, 42)
@@ -46,79 +51,79 @@ def test_init_structure():
 
 def test_step_cost_matches_numpy_and_is_nonnegative():
     mod, params, fns = _setup()
+    step, quad, feat = jax.jit(fns.step_cost), jax.jit(fns.quadratic_part), jax.jit(fns.features)
     rng = np.random.default_rng(0)
+    A, b = np.asarray(params["params"]["quad"]["A"]), np.asarray(params["params"]["quad"]["b"])
     for _ in range(5):
         o = rng.normal(size=dO).astype(np.float32)
         u = rng.normal(size=dU).astype(np.float32)
         c_ref, q_ref = _np_cost(params, o.astype(np.float64), u.astype(np.float64))
-        np.testing.assert_allclose(fns.step_cost(params, o, u), c_ref, rtol=2e-5)
-        q = fns.quadratic_part(params, o)
+        np.testing.assert_allclose(step(params, o, u), c_ref, rtol=2e-5)
+        q = quad(params, o)
         np.testing.assert_allclose(q, q_ref, rtol=2e-5)
         assert float(q) >= 0.0
-        np.testing.assert_allclose(jnp.sum(jnp.square(params["params"]["quad"]["A"]
-                                                      @ fns.features(params, o)
-                                                      + params["params"]["quad"]["b"])), q, rtol=1e-5)
+        z = A @ np.asarray(feat(params, o)) + b
+        np.testing.assert_allclose(z @ z, q, rtol=1e-5)
 
 
 def test_trajectory_cost_sums_and_batches():
     mod, params, fns = _setup()
-    o = jax.random.normal(jax.random.key(3), (T, dO))
-    u = jax.random.normal(jax.random.key(4), (T, dU))
-    per_step = np.array([float(fns.step_cost(params, o[t], u[t])) for t in range(T)])
-    np.testing.assert_allclose(fns.step_costs(params, o, u), per_step, rtol=1e-5)
-    np.testing.assert_allclose(fns.trajectory_cost(params, o, u), per_step.sum(), rtol=1e-5)
-    jitted = jax.jit(fns.trajectory_cost)(params, o, u)
-    np.testing.assert_allclose(jitted, per_step.sum(), rtol=1e-5)
-    vm = jax.vmap(fns.trajectory_cost, in_axes=(None, 0, 0))(params, jnp.stack([o, -o]),
-                                                             jnp.stack([u, u]))
+    o = _randn(3, (T, dO))
+    u = _randn(4, (T, dU))
+    per_step = np.array([_np_cost(params, np.asarray(o[t], np.float64),
+                                  np.asarray(u[t], np.float64))[0] for t in range(T)])
+    np.testing.assert_allclose(jax.jit(fns.step_costs)(params, o, u), per_step, rtol=1e-5)
+    traj = jax.jit(fns.trajectory_cost)
+    np.testing.assert_allclose(traj(params, o, u), per_step.sum(), rtol=1e-5)
+    vm = jax.jit(jax.vmap(fns.trajectory_cost, in_axes=(None, 0, 0)))(
+        params, jnp.stack([o, -o]), jnp.stack([u, u]))
     np.testing.assert_allclose(vm[0], per_step.sum(), rtol=1e-5)
-    np.testing.assert_allclose(vm[1], fns.trajectory_cost(params, -o, u), rtol=1e-5)
+    np.testing.assert_allclose(vm[1], traj(params, -o, u), rtol=1e-5)
 
 
 def test_gradients():
     mod, params, fns = _setup()
-    o = jax.random.normal(jax.random.key(5), (dO,))
-    u = jax.random.normal(jax.random.key(6), (dU,))
+    o = _randn(5, (dO,))
+    u = _randn(6, (dU,))
     # action gradient: d/du sum wu u^2 = 2 wu u ; Hessian 2 diag(wu)
-    np.testing.assert_allclose(jax.grad(fns.step_cost, argnums=2)(params, o, u),
+    np.testing.assert_allclose(jax.jit(jax.grad(fns.step_cost, argnums=2))(params, o, u),
                                2 * np.asarray(WU) * np.asarray(u), rtol=1e-5)
-    np.testing.assert_allclose(jax.hessian(fns.step_cost, argnums=2)(params, o, u),
+    np.testing.assert_allclose(jax.jit(jax.hessian(fns.step_cost, argnums=2))(params, o, u),
                                2 * np.diag(WU), rtol=1e-5)
     # observation gradient vs central finite differences (float64 NumPy reference)
-    g = np.asarray(jax.grad(fns.step_cost, argnums=1)(params, o, u))
+    g = np.asarray(jax.jit(jax.grad(fns.step_cost, argnums=1))(params, o, u))
     eps = 1e-4
     on, un = np.asarray(o, np.float64), np.asarray(u, np.float64)
     fd = np.array([(_np_cost(params, on + eps * e, un)[0] - _np_cost(params, on - eps * e, un)[0])
                    / (2 * eps) for e in np.eye(dO)])
     np.testing.assert_allclose(g, fd, rtol=1e-3, atol=1e-4)
     # parameter gradients exist and are finite
-    gp = jax.grad(fns.trajectory_cost)(params, jnp.stack([o] * 3), jnp.stack([u] * 3))
+    gp = jax.jit(jax.grad(fns.trajectory_cost))(params, jnp.stack([o] * 3), jnp.stack([u] * 3))
     assert all(bool(jnp.all(jnp.isfinite(l))) for l in jax.tree.leaves(gp))
     assert float(jnp.abs(gp["params"]["quad"]["A"]).max()) > 0
 
 
 def test_vision_cost_net_frozen_and_finetuned():
-    img = jax.random.uniform(jax.random.key(7), (64, 80, 3))
+    img = jnp.asarray(np.random.default_rng(7).uniform(size=(64, 80, 3)), jnp.float32)
     obs = {"image": img, "state": jnp.ones(10)}
     u = jnp.ones(dU)
     pol_mod = networks.ConvPolicy(out_dim=dU)
-    pol_params = networks.init_policy(pol_mod, jax.random.key(8), obs)
+    pol_params = jax.jit(networks.init_policy, static_argnums=0)(pol_mod, jax.random.key(8), obs)
+    feats = jax.jit(networks.make_features_fn(pol_mod))(pol_params, img)
     for train_conv in (False, True):
         mod = C.VisionCostNet(wu=WU, train_conv=train_conv, init_std=0.3)
-        params = C.init_cost(mod, jax.random.key(9), obs, u)
+        params = jax.jit(mod.init)(jax.random.key(9), obs, u)
         params = C.init_trunk_from_policy(params, pol_params)
         np.testing.assert_array_equal(params["params"]["trunk"]["conv2"]["kernel"],
                                       pol_params.net["params"]["trunk"]["conv2"]["kernel"])
         fns = C.make_cost_fns(mod)
         # phi sees [state, policy feature points]
-        feats = networks.make_features_fn(pol_mod)(pol_params, img)
         flat = jnp.concatenate([obs["state"], feats])
-        flat_mod = C.CostNet(wu=WU, init_std=0.3)
         flat_params = {"params": {"phi": params["params"]["phi"], "quad": params["params"]["quad"]}}
-        np.testing.assert_allclose(fns.step_cost(params, obs, u),
-                                   C.make_cost_fns(flat_mod).step_cost(flat_params, flat, u),
-                                   rtol=1e-4)
-        g = jax.grad(fns.step_cost)(params, obs, u)
+        np.testing.assert_allclose(jax.jit(fns.step_cost)(params, obs, u),
+                                   _np_cost(flat_params, np.asarray(flat, np.float64),
+                                            np.asarray(u, np.float64))[0], rtol=1e-4)
+        g = jax.jit(jax.grad(fns.step_cost))(params, obs, u)
         conv_g = float(jnp.abs(g["params"]["trunk"]["conv1"]["kernel"]).max())
         if train_conv:
             assert conv_g > 0

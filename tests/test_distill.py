@@ -11,32 +11,37 @@ from s3g_jax.policy import networks
 from s3g_jax.types import LinearGaussianPolicy
 
 
-def _random_lg(key, T, dU, dX, scale=0.5):
-    k1, k2, k3 = jax.random.split(key, 3)
-    K = jax.random.normal(k1, (T, dU, dX)) * scale
-    k = jax.random.normal(k2, (T, dU)) * scale
-    A = jax.random.normal(k3, (T, dU, dU)) * 0.3
+def _randn(seed, shape):
+    """Test data from NumPy (cheaper than compiling a JAX random op per call)."""
+    return jnp.asarray(np.random.default_rng(seed).normal(size=shape), jnp.float32)
+
+
+def _random_lg(seed, T, dU, dX, scale=0.5):
+    K = _randn(seed, (T, dU, dX)) * scale
+    k = _randn(seed + 100, (T, dU)) * scale
+    A = _randn(seed + 200, (T, dU, dU)) * 0.3
     cov = A @ jnp.swapaxes(A, -1, -2) + 0.2 * jnp.eye(dU)
     return LinearGaussianPolicy(K, k, cov)
 
 
 def test_lg_targets_match_numpy():
     T, dU, dX, N = 4, 2, 3, 5
-    pol = _random_lg(jax.random.key(0), T, dU, dX)
-    x = jax.random.normal(jax.random.key(1), (N, T, dX))
-    mean, prec = D.lg_targets(pol, x)
+    pol = _random_lg(0, T, dU, dX)
+    x = _randn(1, (N, T, dX))
+    tg = jax.jit(D.lg_targets)
+    mean, prec = tg(pol, x)
     K, k, cov, xn = map(np.asarray, (pol.K, pol.k, pol.cov, x))
     for n in range(N):
         for t in range(T):
             np.testing.assert_allclose(mean[n, t], K[t] @ xn[n, t] + k[t], rtol=1e-5, atol=1e-5)
             np.testing.assert_allclose(prec[n, t], np.linalg.inv(cov[t]), rtol=1e-4, atol=1e-4)
-    mj, pj = jax.jit(D.lg_targets)(pol, x)
-    np.testing.assert_allclose(mj, mean, atol=1e-6)
-    # vmap over conditions
+    # vmap over conditions equals per-condition calls
     pols = jax.tree.map(lambda a: jnp.stack([a, 2 * a]), pol)
-    mv, _ = jax.vmap(D.lg_targets)(pols, jnp.stack([x, x]))
-    m2, _ = D.lg_targets(jax.tree.map(lambda a: 2 * a, pol), x)
+    mv, pv = jax.jit(jax.vmap(D.lg_targets))(pols, jnp.stack([x, x]))
+    m2, p2 = tg(jax.tree.map(lambda a: 2 * a, pol), x)
+    np.testing.assert_allclose(mv[0], mean, atol=1e-5)
     np.testing.assert_allclose(mv[1], m2, atol=1e-5)
+    np.testing.assert_allclose(pv[1], p2, rtol=1e-5)
 
 
 def test_policy_variance_matches_numpy():
@@ -54,31 +59,32 @@ def test_policy_variance_matches_numpy():
 
 def test_distill_matches_linear_gaussian_target():
     T, dU, dX, N = 5, 2, 4, 8
-    pol = _random_lg(jax.random.key(3), T, dU, dX, scale=0.7)
+    pol = _random_lg(3, T, dU, dX, scale=0.7)
     # a time-invariant target so a feed-forward policy of x can represent it
     pol = pol._replace(K=jnp.broadcast_to(pol.K[0], pol.K.shape),
                        k=jnp.broadcast_to(pol.k[0], pol.k.shape),
                        cov=jnp.broadcast_to(pol.cov[0], pol.cov.shape))
-    x = jax.random.normal(jax.random.key(4), (N, T, dX))
-    mean, prec = D.lg_targets(pol, x)
+    x = _randn(4, (N, T, dX))
+    mean, prec = jax.jit(D.lg_targets)(pol, x)
     obs, mean, prec = x.reshape(-1, dX), mean.reshape(-1, dU), prec.reshape(-1, dU, dU)
 
     mod = networks.MLP(dU)
-    params = networks.init_policy(mod, jax.random.key(5), obs[0])
+    params = jax.jit(networks.init_policy, static_argnums=0)(mod, jax.random.key(5), obs[0])
     params = params._replace(obs_norm=networks.fit_obs_normalizer(obs))
     apply = networks.make_policy_apply(mod)
     opt = D.default_optimizer()
-    opt_state = opt.init(params)
-    loss0, data0 = D.distill_loss(params, apply, obs, mean, prec, 0.0)
+    opt_state = jax.jit(opt.init)(params)
+    dl = jax.jit(D.distill_loss, static_argnums=1)
+    loss0, data0 = dl(params, apply, obs, mean, prec, 0.0)
 
     run = jax.jit(functools.partial(D.distill, optimizer=opt, apply_fn=apply, num_steps=1500,
                                     batch_size=25, weight_decay=1e-5))
     new_params, _, metrics = run(params, opt_state, obs=obs, target_mean=mean,
                                  target_prec=prec, key=jax.random.key(6))
     assert metrics["loss"].shape == (1500,)
-    loss1, data1 = D.distill_loss(new_params, apply, obs, mean, prec, 0.0)
+    loss1, data1 = dl(new_params, apply, obs, mean, prec, 0.0)
     assert float(data1) < 0.02 * float(data0), (float(data0), float(data1))
-    pred = jax.vmap(apply, in_axes=(None, 0))(new_params, obs)
+    pred = jax.jit(jax.vmap(apply, in_axes=(None, 0)))(new_params, obs)
     err = float(jnp.sqrt(jnp.mean(jnp.sum((pred - mean) ** 2, -1))))
     scale = float(jnp.sqrt(jnp.mean(jnp.sum(mean ** 2, -1))))
     assert err < 0.15 * scale, (err, scale)
@@ -90,14 +96,14 @@ def test_distill_matches_linear_gaussian_target():
 def test_distill_loss_and_weight_decay_and_frozen():
     dO, dU, B = 3, 2, 6
     mod = networks.MLP(dU, hidden=(5,))
-    params = networks.init_policy(mod, jax.random.key(0), jnp.zeros(dO))
+    params = jax.jit(networks.init_policy, static_argnums=0)(mod, jax.random.key(0), jnp.zeros(dO))
     apply = networks.make_policy_apply(mod)
-    obs = jax.random.normal(jax.random.key(1), (B, dO))
-    mean = jax.random.normal(jax.random.key(2), (B, dU))
-    A = jax.random.normal(jax.random.key(3), (B, dU, dU))
+    obs = _randn(1, (B, dO))
+    mean = _randn(2, (B, dU))
+    A = _randn(3, (B, dU, dU))
     prec = A @ jnp.swapaxes(A, 1, 2) + jnp.eye(dU)
-    total, data = D.distill_loss(params, apply, obs, mean, prec, 0.1)
-    pred = np.asarray(jax.vmap(apply, in_axes=(None, 0))(params, obs))
+    total, data = jax.jit(D.distill_loss, static_argnums=1)(params, apply, obs, mean, prec, 0.1)
+    pred = np.asarray(jax.jit(jax.vmap(apply, in_axes=(None, 0)))(params, obs))
     r = np.asarray(mean) - pred
     expected_data = sum(r[i] @ np.asarray(prec[i]) @ r[i] for i in range(B)) / (2 * B)
     w2 = sum(float(np.sum(np.asarray(l) ** 2)) for l in jax.tree.leaves(params.net))
@@ -106,8 +112,19 @@ def test_distill_loss_and_weight_decay_and_frozen():
     # a frozen subtree does not move
     mask = networks.trainable_mask(params, frozen=("hidden_0",))
     opt = D.default_optimizer()
-    new, _, _ = D.distill(params, opt.init(params), opt, apply, obs, mean, prec,
-                          jax.random.key(4), num_steps=5, batch_size=4, trainable=mask)
+    run = jax.jit(D.distill, static_argnames=("optimizer", "apply_fn", "num_steps", "batch_size"))
+    new, _, _ = run(params, opt.init(params), opt, apply, obs, mean, prec, jax.random.key(4),
+                    num_steps=5, batch_size=4, trainable=mask)
     np.testing.assert_array_equal(new.net["params"]["hidden_0"]["kernel"],
                                   params.net["params"]["hidden_0"]["kernel"])
     assert not np.allclose(new.net["params"]["out"]["kernel"], params.net["params"]["out"]["kernel"])
+    # vmap over seeds (keys) equals separate runs
+    keys = jax.random.split(jax.random.key(5), 2)
+    one = functools.partial(D.distill, optimizer=opt, apply_fn=apply, num_steps=5, batch_size=4)
+    seeded = lambda k: one(params, opt.init(params), obs=obs, target_mean=mean,
+                           target_prec=prec, key=k)
+    vm, _, vm_metrics = jax.jit(jax.vmap(seeded))(keys)
+    single, _, single_metrics = jax.jit(seeded)(keys[1])
+    np.testing.assert_allclose(vm_metrics["loss"][1], single_metrics["loss"], rtol=1e-5)
+    np.testing.assert_allclose(vm.net["params"]["out"]["kernel"][1],
+                               single.net["params"]["out"]["kernel"], rtol=1e-4, atol=1e-6)

@@ -12,25 +12,30 @@ from s3g_jax.reward import ioc
 from s3g_jax.types import LinearGaussianPolicy
 
 
-def _random_proposals(key, P, T, dU, dX):
-    k1, k2, k3 = jax.random.split(key, 3)
-    K = jax.random.normal(k1, (P, T, dU, dX)) * 0.5
-    k = jax.random.normal(k2, (P, T, dU))
-    A = jax.random.normal(k3, (P, T, dU, dU)) * 0.5
+def _randn(seed, shape):
+    """Test data from NumPy (cheaper than compiling a JAX random op per call)."""
+    return jnp.asarray(np.random.default_rng(seed).normal(size=shape), jnp.float32)
+
+
+def _random_proposals(seed, P, T, dU, dX):
+    K = _randn(seed, (P, T, dU, dX)) * 0.5
+    k = _randn(seed + 100, (P, T, dU))
+    A = _randn(seed + 200, (P, T, dU, dU)) * 0.5
     cov = A @ jnp.swapaxes(A, -1, -2) + 0.5 * jnp.eye(dU)
     return LinearGaussianPolicy(K, k, cov)
 
 
 def test_trajectory_log_density_matches_scipy_mixture_with_padding():
     P, T, dU, dX, N = 4, 3, 2, 3, 6
-    props = _random_proposals(jax.random.key(0), P, T, dU, dX)
+    props = _random_proposals(0, P, T, dU, dX)
     counts = jnp.array([5.0, 0.0, 10.0, 0.0])
     # padding entries hold garbage: they must not matter
     props = LinearGaussianPolicy(props.K.at[1].set(jnp.nan), props.k.at[3].set(jnp.nan),
                                  props.cov.at[1].set(0.0).at[3].set(jnp.nan))
-    x = jax.random.normal(jax.random.key(1), (N, T, dX))
-    u = jax.random.normal(jax.random.key(2), (N, T, dU))
-    got = ioc.trajectory_log_density(x, u, props, counts)
+    x = _randn(1, (N, T, dX))
+    u = _randn(2, (N, T, dU))
+    tld = jax.jit(ioc.trajectory_log_density)
+    got = tld(x, u, props, counts)
     assert bool(jnp.all(jnp.isfinite(got)))
 
     K, k, cov, xn, un = (np.asarray(a, np.float64) for a in (props.K, props.k, props.cov, x, u))
@@ -45,14 +50,12 @@ def test_trajectory_log_density_matches_scipy_mixture_with_padding():
             dens += w[p] * np.exp(lp)
         np.testing.assert_allclose(got[n], np.log(dens), rtol=1e-5, atol=1e-4)
 
-    # jit and vmap (e.g. over conditions) equal the plain call; gradients are NaN-free
-    np.testing.assert_allclose(jax.jit(ioc.trajectory_log_density)(x, u, props, counts), got,
-                               atol=1e-5)
-    vm = jax.vmap(ioc.trajectory_log_density, in_axes=(0, 0, None, None))(
+    # vmap (e.g. over conditions) equals per-condition calls; gradients are NaN-free
+    vm = jax.jit(jax.vmap(ioc.trajectory_log_density, in_axes=(0, 0, None, None)))(
         jnp.stack([x, x]), jnp.stack([u, 2 * u]), props, counts)
-    np.testing.assert_allclose(vm[1], ioc.trajectory_log_density(x, 2 * u, props, counts),
-                               atol=1e-5)
-    g = jax.grad(lambda uu: ioc.trajectory_log_density(x, uu, props, counts).sum())(u)
+    np.testing.assert_allclose(vm[0], got, atol=1e-5)
+    np.testing.assert_allclose(vm[1], tld(x, 2 * u, props, counts), atol=1e-5)
+    g = jax.jit(jax.grad(lambda uu: ioc.trajectory_log_density(x, uu, props, counts).sum()))(u)
     assert bool(jnp.all(jnp.isfinite(g)))
 
 
@@ -90,7 +93,7 @@ def test_loss_equals_exact_nll_closed_form_partition():
     # log q through trajectory_log_density (T = 1, dX = 1, K = 0)
     props = LinearGaussianPolicy(jnp.zeros((1, 1, d, 1)), jnp.asarray(m[None, None], jnp.float32),
                                  jnp.asarray(S[None, None], jnp.float32))
-    log_q = ioc.trajectory_log_density(jnp.zeros((Ns, 1, 1)), jnp.asarray(samples[:, None],
+    log_q = jax.jit(ioc.trajectory_log_density)(jnp.zeros((Ns, 1, 1)), jnp.asarray(samples[:, None],
                                                                           jnp.float32),
                                        props, jnp.ones(1))
     np.testing.assert_allclose(log_q[:5], multivariate_normal(m, S).logpdf(samples[:5]), rtol=1e-4)
@@ -102,6 +105,7 @@ def test_loss_equals_exact_nll_closed_form_partition():
         r = u - aa
         return 0.5 * jnp.einsum("ni,ij,nj->n", r, Qj, r)
 
+    @jax.jit
     def L(aa):
         return ioc.loss(cost(aa, demos_j), cost(aa, samples_j), log_q)
 
@@ -111,11 +115,11 @@ def test_loss_equals_exact_nll_closed_form_partition():
     # Monte Carlo error of log Z-hat: std of the weights / (mean sqrt(Ns)) ~ 1e-3 here
     np.testing.assert_allclose(float(L(aj)), exact, atol=0.02)
     # the estimated partition function alone
-    lz = ioc.log_partition(cost(aj, samples_j), log_q)
+    lz = jax.jit(ioc.log_partition)(cost(aj, samples_j), log_q)
     np.testing.assert_allclose(float(lz), log_Z, atol=0.02)
 
     # gradient w.r.t. a equals a finite difference of the loss (same samples) ...
-    g = np.asarray(jax.grad(L)(aj))
+    g = np.asarray(jax.jit(jax.grad(L))(aj))
     eps = 1e-2
     fd = np.array([(float(L(aj + eps * e)) - float(L(aj - eps * e))) / (2 * eps)
                    for e in jnp.eye(d)])
@@ -155,16 +159,23 @@ def test_archive_append_ring_buffer():
     np.testing.assert_array_equal(arc.log_q, [5, 1, 2, 3, 4])
     np.testing.assert_array_equal(arc.u[:, 0, 0], [5, 1, 2, 3, 4])
     assert int(arc.count) == 6 and bool(arc.valid.all())
+    # one archive per condition: vmap equals separate appends
+    two = jax.tree.map(lambda a: jnp.stack([a, a]), arc)
+    new_u = jnp.stack([jnp.full((1, T, dU), 7.0), jnp.full((1, T, dU), 8.0)])
+    out = jax.jit(jax.vmap(ioc.append))(two, new_u.repeat(2, -1), new_u, new_u.repeat(2, -1),
+                                        jnp.array([[7.0], [8.0]]))
+    single = append(arc, new_u[1].repeat(2, -1), new_u[1], new_u[1].repeat(2, -1), jnp.array([8.0]))
+    np.testing.assert_array_equal(out.log_q[1], single.log_q)
+    np.testing.assert_array_equal(out.log_q[0], [5, 7, 2, 3, 4])
 
 
-def _toy_archives(key, T, dO, dU, cap_d, cap_s, nd, ns, poison=True):
+def _toy_archives(seed, T, dO, dU, cap_d, cap_s, nd, ns):
     """Demos concentrated near 0, samples broad; log q exact for both; invalid slots NaN."""
-    kd, ks, ku = jax.random.split(key, 3)
     sd_demo, sd_samp = 0.1, 1.0
-    demo_o = sd_demo * jax.random.normal(kd, (nd, T, dO))
-    samp_o = sd_samp * jax.random.normal(ks, (ns, T, dO))
-    demo_u = 0.1 * jax.random.normal(ku, (nd, T, dU))
-    samp_u = 0.1 * jax.random.normal(ku, (ns, T, dU))
+    demo_o = sd_demo * _randn(seed, (nd, T, dO))
+    samp_o = sd_samp * _randn(seed + 1, (ns, T, dO))
+    demo_u = 0.1 * _randn(seed + 2, (nd, T, dU))
+    samp_u = 0.1 * _randn(seed + 3, (ns, T, dU))
 
     def gauss_logpdf(z, sd):
         return jnp.sum(-0.5 * (z / sd) ** 2 - jnp.log(sd) - 0.5 * np.log(2 * np.pi), axis=(1, 2))
@@ -173,8 +184,9 @@ def _toy_archives(key, T, dO, dU, cap_d, cap_s, nd, ns, poison=True):
     def log_q(o):
         return jnp.logaddexp(gauss_logpdf(o, sd_demo), gauss_logpdf(o, sd_samp)) - np.log(2.0)
 
+    @functools.partial(jax.jit, static_argnums=0)
     def make(cap, o, u):
-        fill = jnp.nan if poison else 0.0
+        fill = jnp.nan
         arc = ioc.empty_archive(cap, o[0], u[0], o[0])
         arc = arc._replace(obs=jnp.full_like(arc.obs, fill), u=jnp.full_like(arc.u, fill),
                            x=jnp.full_like(arc.x, fill), log_q=jnp.full_like(arc.log_q, fill))
@@ -183,45 +195,68 @@ def _toy_archives(key, T, dO, dU, cap_d, cap_s, nd, ns, poison=True):
     return make(cap_d, demo_o, demo_u), make(cap_s, samp_o, samp_u)
 
 
-def _full_loss(params, fns, demos, samples, mono_weight):
-    v, s = demos.valid, samples.valid
-    d = ioc.IOCBatch(demos.obs[v], demos.u[v], demos.log_q[v])
-    sb = ioc.IOCBatch(samples.obs[s], samples.u[s], samples.log_q[s])
-    return float(ioc.ioc_loss(params, fns, d, sb, mono_weight))
+def _valid_batch(arc):
+    v = np.flatnonzero(np.asarray(arc.valid))
+    return ioc.IOCBatch(arc.obs[v], arc.u[v], arc.log_q[v])
+
+
+_T, _DO, _DU = 4, 2, 1
+_MOD = C.CostNet(wu=(0.01,), hidden=(16, 16), feature_dim=8, init_std=0.3)
+_FNS = C.make_cost_fns(_MOD)
+
+
+def _toy_problem():
+    demos, samples = _toy_archives(0, _T, _DO, _DU, 12, 40, 8, 30)
+    params = jax.jit(_MOD.init)(jax.random.key(1), jnp.zeros(_DO), jnp.zeros(_DU))
+    return demos, samples, params
+
+
+@jax.jit
+def _evaluate(params, d, s, mono_weight):
+    """ioc_loss on full batches, plus the pieces an independent assembly needs."""
+    tc = jax.vmap(_FNS.trajectory_cost, in_axes=(None, 0, 0))
+    cq = jax.vmap(_FNS.quadratic_parts, in_axes=(None, 0))(params, d.obs)
+    return (ioc.ioc_loss(params, _FNS, d, s, mono_weight), tc(params, d.obs, d.u),
+            tc(params, s.obs, s.u), cq)
 
 
 def test_ioc_update_decreases_loss_and_ignores_invalid_entries():
-    T, dO, dU = 4, 2, 1
-    demos, samples = _toy_archives(jax.random.key(0), T, dO, dU, cap_d=12, cap_s=40, nd=8, ns=30)
-    mod = C.CostNet(wu=(0.01,), hidden=(16, 16), feature_dim=8, init_std=0.3)
-    params = C.init_cost(mod, jax.random.key(1), jnp.zeros(dO), jnp.zeros(dU))
-    fns = C.make_cost_fns(mod)
+    demos, samples, params = _toy_problem()
+    dv, sv = _valid_batch(demos), _valid_batch(samples)
     opt = ioc.default_optimizer(1e-2)
-    mono = 0.0
-    before = _full_loss(params, fns, demos, samples, mono)
-    run = jax.jit(functools.partial(ioc.ioc_update, optimizer=opt, cost_fns=fns, num_steps=150,
-                                    demo_batch_size=5, sample_batch_size=5, mono_weight=mono))
+    before = float(_evaluate(params, dv, sv, 0.0)[0])
+    run = jax.jit(functools.partial(ioc.ioc_update, optimizer=opt, cost_fns=_FNS, num_steps=150,
+                                    demo_batch_size=5, sample_batch_size=5, mono_weight=0.0))
     new, _, metrics = run(params, opt.init(params), demos=demos, samples=samples,
                           key=jax.random.key(2))
     assert metrics["loss"].shape == (150,)
     assert all(bool(jnp.all(jnp.isfinite(m))) for m in jax.tree.leaves(metrics))
     assert all(bool(jnp.all(jnp.isfinite(l))) for l in jax.tree.leaves(new))
-    after = _full_loss(new, fns, demos, samples, mono)
-    assert after < before - 0.5, (before, after)
+    after, dcs, scs, cq = (np.asarray(a, np.float64) for a in _evaluate(new, dv, sv, 100.0))
+    after0 = float(_evaluate(new, dv, sv, 0.0)[0])
+    assert after0 < before - 0.5, (before, after0)
     # demos now cheaper than samples
-    tc = jax.vmap(fns.trajectory_cost, in_axes=(None, 0, 0))
-    dc = tc(new, demos.obs[demos.valid], demos.u[demos.valid]).mean()
-    sc = tc(new, samples.obs[samples.valid], samples.u[samples.valid]).mean()
-    assert float(dc) < float(sc)
+    assert dcs.mean() < scs.mean()
+    # ioc_loss equals its definition (independent NumPy assembly), mono term included
+    a = -np.concatenate([dcs, scs]) - np.concatenate([dv.log_q, sv.log_q])
+    nll = dcs.mean() + a.max() + np.log(np.mean(np.exp(a - a.max())))
+    mono = sum(0.5 * max(0.0, cq[i, t + 1] - cq[i, t] + 1.0) ** 2
+               for i in range(cq.shape[0]) for t in range(1, _T - 1))
+    np.testing.assert_allclose(after, nll + 100.0 * mono, rtol=1e-5)
+    np.testing.assert_allclose(after0, nll, rtol=1e-5)
 
-    # the same ioc_loss on a batch equals its definition
-    d = ioc.IOCBatch(demos.obs[:3], demos.u[:3], demos.log_q[:3])
-    s = ioc.IOCBatch(samples.obs[:4], samples.u[:4], samples.log_q[:4])
-    dcs, scs = tc(new, d.obs, d.u), tc(new, s.obs, s.u)
-    cq = jax.vmap(fns.quadratic_parts, in_axes=(None, 0))(new, d.obs)
-    expected = (ioc.loss(dcs, jnp.concatenate([dcs, scs]), jnp.concatenate([d.log_q, s.log_q]))
-                + 100.0 * ioc.monotonic_regularizer(cq))
-    np.testing.assert_allclose(ioc.ioc_loss(new, fns, d, s), expected, rtol=1e-5)
+
+def test_ioc_update_vmaps_over_seeds():
+    demos, samples, params = _toy_problem()
+    opt = ioc.default_optimizer()
+    one = functools.partial(ioc.ioc_update, optimizer=opt, cost_fns=_FNS, num_steps=3,
+                            demo_batch_size=2, sample_batch_size=3)
+    keys = jax.random.split(jax.random.key(4), 2)
+    run = lambda k: one(params, opt.init(params), demos=demos, samples=samples, key=k)
+    _, _, vm = jax.jit(jax.vmap(run))(keys)
+    _, _, single = jax.jit(run)(keys[1])
+    np.testing.assert_allclose(vm["loss"][1], single["loss"], rtol=1e-5)
+    assert bool(jnp.all(jnp.isfinite(vm["loss"])))
 
 
 def test_sample_indices_never_draw_invalid():
@@ -232,14 +267,19 @@ def test_sample_indices_never_draw_invalid():
 
 def test_refresh_log_q():
     T, dU, dX = 3, 2, 2
-    props = _random_proposals(jax.random.key(3), 2, T, dU, dX)
-    x = jax.random.normal(jax.random.key(4), (4, T, dX))
-    u = jax.random.normal(jax.random.key(5), (4, T, dU))
-    arc = ioc.empty_archive(6, x[0], u[0], x[0])
-    arc = arc._replace(x=arc.x.at[4:].set(jnp.nan))
-    arc = ioc.append(arc, x, u, x)
-    arc = ioc.refresh_log_q(arc, props, jnp.array([1.0, 3.0]))
+    props = _random_proposals(3, 2, T, dU, dX)
+    x = _randn(4, (4, T, dX))
+    u = _randn(5, (4, T, dU))
+    counts = jnp.array([1.0, 3.0])
+
+    @jax.jit
+    def build():
+        arc = ioc.empty_archive(6, x[0], u[0], x[0])
+        arc = arc._replace(x=arc.x.at[4:].set(jnp.nan))
+        arc = ioc.append(arc, x, u, x)
+        return ioc.refresh_log_q(arc, props, counts)
+
+    arc = build()
     np.testing.assert_allclose(arc.log_q[:4],
-                               ioc.trajectory_log_density(x, u, props, jnp.array([1.0, 3.0])),
-                               atol=1e-5)
+                               jax.jit(ioc.trajectory_log_density)(x, u, props, counts), atol=1e-5)
     np.testing.assert_array_equal(arc.log_q[4:], 0.0)

@@ -7,28 +7,33 @@ import numpy as np
 from s3g_jax.policy import linearize as L
 from s3g_jax.policy import networks
 
+
+def _randn(seed, shape):
+    """Test data from NumPy (cheaper than compiling a JAX random op per call)."""
+    return jnp.asarray(np.random.default_rng(seed).normal(size=shape), jnp.float32)
+
 T, dU, dX, N = 6, 2, 4, 12
+lin = jax.jit(L.linearize, static_argnames="regularization")
 
 
-def _linear_policy(key):
-    k1, k2 = jax.random.split(key)
-    return jax.random.normal(k1, (T, dU, dX)), jax.random.normal(k2, (T, dU))
+def _linear_policy(seed):
+    return _randn(seed, (T, dU, dX)), _randn(seed + 100, (T, dU))
 
 
 def test_linearize_recovers_linear_policy():
-    K, k = _linear_policy(jax.random.key(0))
-    x = jax.random.normal(jax.random.key(1), (N, T, dX)) * 2 + 1
+    K, k = _linear_policy(0)
+    x = _randn(1, (N, T, dX)) * 2 + 1
     u = jnp.einsum("tux,ntx->ntu", K, x) + k
     var = jnp.array([0.3, 0.7])
-    fit = L.linearize(x, u, var)
+    fit = lin(x, u, var)
     np.testing.assert_allclose(fit.K, K, atol=2e-4)
     np.testing.assert_allclose(fit.k, k, atol=5e-4)
     np.testing.assert_allclose(fit.cov, jnp.broadcast_to(jnp.diag(var), (T, dU, dU)), atol=1e-4)
-    # jit and vmap (over conditions) equal the plain call
-    fj = jax.jit(L.linearize)(x, u, var)
-    np.testing.assert_allclose(fj.K, fit.K, atol=1e-5)
-    fv = jax.vmap(L.linearize, in_axes=(0, 0, None))(jnp.stack([x, x]), jnp.stack([u, 2 * u]), var)
-    np.testing.assert_allclose(fv.K[1], 2 * K, atol=5e-4)
+    # vmap (over conditions) equals per-condition calls
+    fv = jax.jit(jax.vmap(L.linearize, in_axes=(0, 0, None)))(jnp.stack([x, x]),
+                                                              jnp.stack([u, 2 * u]), var)
+    np.testing.assert_allclose(fv.K[0], fit.K, atol=1e-5)
+    np.testing.assert_allclose(fv.K[1], lin(x, 2 * u, var).K, atol=1e-5)
 
 
 def test_linearize_noisy_matches_numpy_regression_and_niw_posterior():
@@ -43,8 +48,8 @@ def test_linearize_noisy_matches_numpy_regression_and_niw_posterior():
     m = np.full((T,), 1.0, np.float32)
     n0 = np.full((T,), 2.0, np.float32)
     for prior in (None, L.NIWPrior(mu0, Phi, m, n0)):
-        fit = L.linearize(jnp.asarray(x), jnp.asarray(u), jnp.asarray(var), prior=prior,
-                          regularization=0.0)
+        fit = lin(jnp.asarray(x), jnp.asarray(u), jnp.asarray(var), prior=prior,
+                  regularization=0.0)
         for t in range(T):
             y = np.concatenate([x[:, t], u[:, t]], -1).astype(np.float64)
             mu = y.mean(0)
@@ -61,38 +66,38 @@ def test_linearize_noisy_matches_numpy_regression_and_niw_posterior():
             np.testing.assert_allclose(fit.k[t], kt, atol=1e-4)
             np.testing.assert_allclose(fit.cov[t], Ct, atol=1e-4)
     # a shared (time-invariant) prior broadcasts
-    shared = L.linearize(jnp.asarray(x), jnp.asarray(u), jnp.asarray(var),
-                         prior=(mu0[0], Phi[0], 1.0, 2.0))
-    per_t = L.linearize(jnp.asarray(x), jnp.asarray(u), jnp.asarray(var),
-                        prior=(np.broadcast_to(mu0[0], (T, D)), np.broadcast_to(Phi[0], (T, D, D)),
-                               m, n0))
+    shared = lin(jnp.asarray(x), jnp.asarray(u), jnp.asarray(var),
+                 prior=(mu0[0], Phi[0], 1.0, 2.0))
+    per_t = lin(jnp.asarray(x), jnp.asarray(u), jnp.asarray(var),
+                prior=(np.broadcast_to(mu0[0], (T, D)), np.broadcast_to(Phi[0], (T, D, D)), m, n0))
     np.testing.assert_allclose(shared.K, per_t.K, atol=1e-5)
     # with a prior, a fit from fewer samples than dimensions is still well defined
-    few = L.linearize(jnp.asarray(x[:2]), jnp.asarray(u[:2]), jnp.asarray(var),
-                      prior=L.NIWPrior(mu0, Phi, m, n0))
+    few = lin(jnp.asarray(x[:2]), jnp.asarray(u[:2]), jnp.asarray(var),
+              prior=L.NIWPrior(mu0, Phi, m, n0))
     assert bool(jnp.all(jnp.isfinite(few.K)))
     assert bool(jnp.all(jnp.linalg.eigvalsh(few.cov) > 0))
 
 
 def test_linearize_jacobian_linear_and_mlp():
-    K, k = _linear_policy(jax.random.key(2))
-    x = jax.random.normal(jax.random.key(3), (N, T, dX))
+    K, k = _linear_policy(2)
+    x = _randn(3, (N, T, dX))
     # exactly linear "network" (time-invariant) -> exact recovery
     Kc, kc = K[0], k[0]
     apply = lambda p, o: p[0] @ o + p[1]
-    fit = L.linearize_jacobian(apply, (Kc, kc), None, x, jnp.ones(dU))
+    linj = jax.jit(L.linearize_jacobian, static_argnums=(0, 2))
+    fit = linj(apply, (Kc, kc), None, x, jnp.ones(dU))
     np.testing.assert_allclose(fit.K, jnp.broadcast_to(Kc, (T, dU, dX)), atol=1e-5)
     np.testing.assert_allclose(fit.k, jnp.broadcast_to(kc, (T, dU)), atol=1e-5)
     np.testing.assert_allclose(fit.cov, jnp.broadcast_to(jnp.eye(dU), (T, dU, dU)))
     # an observation map: obs = 2 x + 1
-    fit2 = L.linearize_jacobian(apply, (Kc, kc), lambda s: 2 * s + 1, x, jnp.ones(dU))
+    fit2 = linj(apply, (Kc, kc), lambda s: 2 * s + 1, x, jnp.ones(dU))
     np.testing.assert_allclose(fit2.K[0], 2 * Kc, atol=1e-5)
     np.testing.assert_allclose(fit2.k[0], kc + Kc @ jnp.ones(dX), atol=1e-4)
-    # an MLP: Jacobian-based K equals the finite-difference mean Jacobian
+    # an MLP: Jacobian-based K equals the mean of NumPy Jacobians
     mod = networks.MLP(dU, hidden=(8,), init_std=0.5)
-    params = networks.init_policy(mod, jax.random.key(4), jnp.zeros(dX))
+    params = jax.jit(networks.init_policy, static_argnums=0)(mod, jax.random.key(4), jnp.zeros(dX))
     ap = networks.make_policy_apply(mod)
-    fj = jax.jit(L.linearize_jacobian, static_argnums=(0, 2))(ap, params, None, x, jnp.ones(dU))
+    fj = linj(ap, params, None, x, jnp.ones(dU))
     # independent NumPy Jacobian of relu(x W1 + b1) W2 + b2 (with the identity normaliser)
     P = params.net["params"]
     W1, b1 = np.asarray(P["hidden_0"]["kernel"], np.float64), np.asarray(P["hidden_0"]["bias"])

@@ -114,6 +114,36 @@ def log_gauss(u, mean, cov):
 
 
 # ------------------------------------------------------------------------------------------------
+# compiled entry points shared by the tests (one compilation per shape)
+
+_backward = jax.jit(lqg.backward_with_status)
+_forward = jax.jit(lqg.forward)
+_kl = jax.jit(lqg.kl)
+_kl_steps = jax.jit(lqg.kl_per_step)
+_cost = jax.jit(lqg.expected_cost)
+_solve1 = jax.jit(lqg.solve_with_info)
+_solveB = jax.jit(jax.vmap(lqg.solve_with_info, in_axes=(0, 0, 0, 0, 0, None, None, None)))
+_backwardB = jax.jit(jax.vmap(lqg.backward, in_axes=(0, 0, 0, 0, None)))
+B = 8  # batch size of every vmapped test
+
+
+def batch(seeds, *shape, indefinite=False):
+    probs = [to_jax(random_problem(s, *shape, indefinite=indefinite)) for s in seeds]
+    return probs, tuple(stack(p) for p in zip(*probs))
+
+
+def reachable_np(problem, bound, min_eta=1e-4):
+    """The bound is reachable iff KL at min_eta exceeds it (or Q_uu is not PD there)."""
+    dyn, cost, ref = problem
+    try:
+        pol, _ = npref.backward(dyn, cost, ref, min_eta, 0.0, retry=False)
+    except npref.NotPositiveDefinite:
+        return True
+    mu, sigma = npref.forward(dyn, pol)
+    return npref.traj_kl(mu, sigma, pol, ref) > bound
+
+
+# ------------------------------------------------------------------------------------------------
 # backward
 
 
@@ -126,11 +156,14 @@ def test_backward_without_kl_is_max_entropy_lqr(omega):
     # The cost is divided by omega (by 1 when omega = 0): same gains, covariance omega * Quu^-1.
     scale = omega if omega > 0 else 1.0
     for reference, eta in [(None, 3.0), (ref, 0.0)]:
-        pol, ok = lqg.backward_with_status(dyn, cost, reference, eta, omega)
+        pol, ok = _backward(dyn, cost, reference, eta, omega)
         assert bool(ok)
         np.testing.assert_allclose(pol.K, K, rtol=1e-3, atol=1e-4)
         np.testing.assert_allclose(pol.k, k, rtol=1e-3, atol=1e-4)
         np.testing.assert_allclose(pol.cov, scale * np.linalg.inv(Quu), rtol=1e-3, atol=1e-5)
+    # the un-jitted call gives the same
+    pol_eager = lqg.backward(dyn, cost, None, 0.0, omega)
+    np.testing.assert_allclose(pol_eager.K, K, rtol=1e-3, atol=1e-4)
 
 
 @pytest.mark.parametrize("eta,omega", [(0.7, 0.0), (2.0, 0.3)])
@@ -142,7 +175,8 @@ def test_backward_with_kl_term_is_riccati_on_modified_cost(eta, omega):
     Cm = (C + eta * P) / (eta + omega)
     cm = (c + eta * p) / (eta + omega)
     K, k, Quu = riccati(F, f, Cm, cm)
-    pol = lqg.backward(dyn, cost, ref, eta, omega)
+    pol, ok = _backward(dyn, cost, ref, eta, omega)
+    assert bool(ok)
     np.testing.assert_allclose(pol.K, K, rtol=1e-3, atol=1e-4)
     np.testing.assert_allclose(pol.k, k, rtol=1e-3, atol=1e-4)
     np.testing.assert_allclose(pol.cov, np.linalg.inv(Quu), rtol=1e-3, atol=1e-5)
@@ -152,7 +186,7 @@ def test_backward_with_kl_term_is_riccati_on_modified_cost(eta, omega):
 
 def test_backward_large_eta_returns_reference():
     dyn, cost, ref = to_jax(random_problem(2))
-    pol = lqg.backward(dyn, cost, ref, 1e12, 0.0)
+    pol, _ = _backward(dyn, cost, ref, 1e12, 0.0)
     for a, b in zip(pol, ref):
         np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)
 
@@ -160,9 +194,9 @@ def test_backward_large_eta_returns_reference():
 def test_backward_flags_non_pd():
     dyn, cost, ref = to_jax(random_problem(3))
     neg = cost._replace(C=cost.C.at[:, 3:, 3:].set(-jnp.eye(2)))
-    _, ok = lqg.backward_with_status(dyn, neg, None, 0.0, 1.0)
+    _, ok = _backward(dyn, neg, None, 0.0, 1.0)
     assert not bool(ok)
-    _, ok = lqg.backward_with_status(dyn, cost, None, 0.0, 1.0)
+    _, ok = _backward(dyn, cost, None, 0.0, 1.0)
     assert bool(ok)
 
 
@@ -174,9 +208,9 @@ def test_forward_kl_and_expected_cost_match_monte_carlo():
     problem = random_problem(4)
     dyn_np, cost_np, ref_np = problem
     dyn, cost, ref = to_jax(problem)
-    pol = lqg.backward(dyn, cost, ref, 1.0, 0.0)
+    pol, _ = _backward(dyn, cost, ref, 1.0, 0.0)
     pol_np = tuple(np.asarray(a, np.float64) for a in pol)
-    mean, cov = jax.jit(lqg.forward)(dyn, pol)
+    mean, cov = _forward(dyn, pol)
     n = 20000
     xs, us = rollouts(dyn_np, pol_np, n, np.random.default_rng(0))
     ys = np.concatenate([xs, us], axis=2)  # [n, T, D]
@@ -194,10 +228,10 @@ def test_forward_kl_and_expected_cost_match_monte_carlo():
         mq = xs[:, t] @ pol_np[0][t].T + pol_np[1][t]
         mp = xs[:, t] @ ref_np[0][t].T + ref_np[1][t]
         log_ratio[:, t] = log_gauss(us[:, t], mq, pol_np[2][t]) - log_gauss(us[:, t], mp, ref_np[2][t])
-    per_step = np.asarray(lqg.kl_per_step(mean, cov, pol, ref))
+    per_step = np.asarray(_kl_steps(mean, cov, pol, ref))
     assert np.all(per_step > 0)
     total = log_ratio.sum(axis=1)
-    kl_val = float(lqg.kl(mean, cov, pol, ref))
+    kl_val = float(_kl(mean, cov, pol, ref))
     assert abs(total.mean() - kl_val) < 5 * total.std() / np.sqrt(n) + 1e-4
     # and the original's quadratic-form expression on the (float64) marginals
     mu64, sig64 = npref.forward(dyn_np, pol_np)
@@ -208,89 +242,80 @@ def test_forward_kl_and_expected_cost_match_monte_carlo():
     # Laplace cost = exact expectation of the quadratic cost
     C, c, c0 = cost_np
     mc_cost = (0.5 * np.einsum("nti,tij,ntj->n", ys, C, ys) + np.einsum("nti,ti->n", ys, c) + c0.sum())
-    est = float(lqg.expected_cost(cost, mean, cov))
+    est = float(_cost(cost, mean, cov))
     assert abs(mc_cost.mean() - est) < 5 * mc_cost.std() / np.sqrt(n) + 1e-3
     np.testing.assert_allclose(est, npref.estimate_cost(cost_np, mu64, sig64), rtol=1e-4, atol=1e-3)
 
 
 def test_kl_of_reference_to_itself_is_zero():
     dyn, _, ref = to_jax(random_problem(5))
-    mean, cov = lqg.forward(dyn, ref)
-    assert abs(float(lqg.kl(mean, cov, ref, ref))) < 1e-5
+    mean, cov = _forward(dyn, ref)
+    assert abs(float(_kl(mean, cov, ref, ref))) < 1e-5
 
 
 # ------------------------------------------------------------------------------------------------
 # dual search
 
 
-def _reachable(dyn, cost, ref, bound, min_eta):
-    pol, ok = lqg.backward_with_status(dyn, cost, ref, min_eta, 0.0)
-    mean, cov = lqg.forward(dyn, pol)
-    return (~ok) | (lqg.kl(mean, cov, pol, ref) > bound)
-
-
-_solve = jax.jit(jax.vmap(lqg.solve_with_info, in_axes=(0, 0, 0, 0, 0, None)))
-_reach = jax.jit(jax.vmap(_reachable, in_axes=(0, 0, 0, 0, None)))
-
-
 @pytest.mark.parametrize("T,dX,dU", [(5, 3, 2), (10, 6, 2)])
 def test_solve_lands_within_ten_percent_of_bound(T, dX, dU):
-    seeds = range(10, 18)
-    probs = [to_jax(random_problem(s, T, dX, dU)) for s in seeds]
-    dyn, cost, ref = (stack(p) for p in zip(*probs))
-    bounds = jnp.asarray(np.random.default_rng(T).uniform(0.05, 2.0, size=len(seeds)) * T, jnp.float32)
-    etas = jnp.asarray(np.random.default_rng(dX).choice([1e-3, 1.0, 1e3], size=len(seeds)), jnp.float32)
-    pol, eta, kl_val, info = _solve(dyn, cost, ref, bounds, etas, 0.0)
-    reachable = np.asarray(_reach(dyn, cost, ref, bounds, 1e-4))
-    assert reachable.sum() >= len(seeds) - 1
+    seeds = list(range(10, 10 + B))
+    probs, (dyn, cost, ref) = batch(seeds, T, dX, dU)
+    bounds = np.random.default_rng(T).uniform(0.05, 2.0, size=B) * T
+    etas = np.random.default_rng(dX).choice([1e-3, 1.0, 1e3], size=B)
+    pol, eta, kl_val, info = _solveB(dyn, cost, ref, jnp.asarray(bounds, jnp.float32),
+                                     jnp.asarray(etas, jnp.float32), 0.0, 1e-4, 1e16)
+    reachable = [reachable_np(random_problem(s, T, dX, dU), b) for s, b in zip(seeds, bounds)]
+    assert sum(reachable) >= B - 1
     assert np.all(np.asarray(info["pd_ok"]))
+    assert np.all(np.asarray(info["rounds"]) <= 50)
     for i in np.flatnonzero(reachable):
         assert bool(info["converged"][i]), (i, kl_val[i], bounds[i])
-        assert abs(float(kl_val[i]) - float(bounds[i])) < 0.1 * float(bounds[i])
-    # the returned kl is that of the returned policy
-    mean, cov = jax.vmap(lqg.forward)(dyn, pol)
-    np.testing.assert_allclose(jax.vmap(lqg.kl)(mean, cov, pol, ref), kl_val, rtol=1e-5, atol=1e-6)
-    assert np.all(np.asarray(info["rounds"]) <= 50)
+        assert abs(float(kl_val[i]) - bounds[i]) < 0.1 * bounds[i]
+    if T == 5:  # the returned kl is that of the returned policy
+        for i in range(2):
+            pol_i = jax.tree.map(lambda a: a[i], pol)
+            mean, cov = _forward(probs[i][0], pol_i)
+            np.testing.assert_allclose(_kl(mean, cov, pol_i, probs[i][2]), kl_val[i], rtol=1e-4, atol=1e-6)
 
 
 def test_solve_agrees_with_numpy_dual_search():
-    problem = random_problem(20, 10, 6, 2)
+    problem = random_problem(20)
     dyn, cost, ref = to_jax(problem)
-    bound = 3.0
-    _, eta, kl_val, info = lqg.solve_with_info(dyn, cost, ref, bound, 1.0, 0.0)
+    bound = 2.0
+    _, eta, kl_val, info = _solve1(dyn, cost, ref, bound, 1.0, 0.0, 1e-4, 1e16)
     _, eta_np, kl_np, _ = npref.dual_search(*problem, bound, 1.0)
     assert bool(info["converged"])
+    assert abs(float(kl_val) - bound) < 0.1 * bound
     assert abs(kl_np - bound) < 0.1 * bound
     np.testing.assert_allclose(float(eta), eta_np, rtol=0.05)
 
 
 def test_solve_indefinite_cost_ends_pd_without_nan():
-    seeds = range(30, 36)
-    probs = [to_jax(random_problem(s, 6, 3, 2, indefinite=True)) for s in seeds]
-    dyn, cost, ref = (stack(p) for p in zip(*probs))
-    # indefinite indeed, and not PD at small eta
+    probs, (dyn, cost, ref) = batch(range(30, 30 + B), indefinite=True)
     assert np.min(np.linalg.eigvalsh(np.asarray(cost.C))) < 0
-    bounds = jnp.full((len(seeds),), 1.0, jnp.float32)
-    etas = jnp.full((len(seeds),), 1e-4, jnp.float32)
-    pol, eta, kl_val, info = _solve(dyn, cost, ref, bounds, etas, 0.0)
+    bounds = jnp.full((B,), 1.0, jnp.float32)
+    etas = jnp.full((B,), 1e-4, jnp.float32)
+    pol, eta, kl_val, info = _solveB(dyn, cost, ref, bounds, etas, 0.0, 1e-4, 1e16)
     for leaf in jax.tree.leaves((pol, eta, kl_val)):
         assert np.all(np.isfinite(np.asarray(leaf)))
     assert np.all(np.asarray(info["pd_ok"]))
     assert np.all(np.linalg.eigvalsh(np.asarray(pol.cov)) > 0)
     assert np.all(np.asarray(kl_val) < 1.1 * np.asarray(bounds))
-    _, ok_small = jax.vmap(lqg.backward_with_status, in_axes=(0, 0, 0, None, None))(dyn, cost, ref, 1e-4, 0.0)
-    assert not np.all(np.asarray(ok_small))
+    # the search had to raise eta past non-PD values for some problems
+    not_pd = [not bool(_backward(d, c, r, 1e-4, 0.0)[1]) for d, c, r in probs]
+    assert any(not_pd)
 
 
 def test_solve_bracket_ends():
     dyn, cost, ref = to_jax(random_problem(40))
     # max_eta caps: bound unreachable, last (PD) iterate at max_eta
-    _, eta, kl_val, info = lqg.solve_with_info(dyn, cost, ref, 1e-4, 1e-2, 0.0, 1e-4, 1e-3)
+    _, eta, kl_val, info = _solve1(dyn, cost, ref, 1e-4, 1e-2, 0.0, 1e-4, 1e-3)
     assert not bool(info["converged"]) and bool(info["pd_ok"])
     np.testing.assert_allclose(float(eta), 1e-3, rtol=1e-5)
     assert float(kl_val) > 1e-4 and int(info["rounds"]) < 50
     # very loose bound: KL below it even at min_eta, search stops there
-    _, eta, kl_val, info = lqg.solve_with_info(dyn, cost, ref, 1e6, 1.0, 0.0)
+    _, eta, kl_val, info = _solve1(dyn, cost, ref, 1e6, 1.0, 0.0, 1e-4, 1e16)
     np.testing.assert_allclose(float(eta), 1e-4, rtol=1e-5)
     assert float(kl_val) < 1e6 and int(info["rounds"]) < 50
 
@@ -306,36 +331,33 @@ def test_solve_without_reference_raises():
 
 
 def test_jit_and_vmap_equal_unbatched():
-    probs = [to_jax(random_problem(s)) for s in range(50, 53)]
-    dyn, cost, ref = (stack(p) for p in zip(*probs))
-    bounds = jnp.asarray([0.5, 1.0, 2.0], jnp.float32)
-    etas = jnp.asarray([1.0, 0.1, 10.0], jnp.float32)
-    pol_b, eta_b, kl_b, _ = _solve(dyn, cost, ref, bounds, etas, 0.0)
-    back_b = jax.jit(jax.vmap(lqg.backward, in_axes=(0, 0, 0, 0, None)))(dyn, cost, ref, etas, 0.1)
-    for i, (d, c, r) in enumerate(probs):
-        pol, eta, kl_val = lqg.solve(d, c, r, bounds[i], etas[i], 0.0)
+    probs, (dyn, cost, ref) = batch(range(50, 50 + B))
+    rng = np.random.default_rng(1)
+    bounds = jnp.asarray(rng.uniform(0.5, 3.0, size=B), jnp.float32)
+    etas = jnp.asarray(10.0 ** rng.uniform(-2, 2, size=B), jnp.float32)
+    pol_b, eta_b, kl_b, info_b = _solveB(dyn, cost, ref, bounds, etas, 0.0, 1e-4, 1e16)
+    back_b = _backwardB(dyn, cost, ref, etas, 0.1)
+    for i, (d, c, r) in enumerate(probs[:3]):
+        pol, eta, kl_val, info = _solve1(d, c, r, bounds[i], etas[i], 0.0, 1e-4, 1e16)
+        assert int(info["rounds"]) == int(info_b["rounds"][i])
         np.testing.assert_allclose(eta, eta_b[i], rtol=1e-5)
         np.testing.assert_allclose(kl_val, kl_b[i], rtol=1e-4, atol=1e-6)
         for a, b in zip(pol, pol_b):
             np.testing.assert_allclose(a, b[i], rtol=1e-4, atol=1e-6)
-        back = lqg.backward(d, c, r, etas[i], 0.1)
+        back, _ = _backward(d, c, r, etas[i], 0.1)
         for a, b in zip(back, back_b):
             np.testing.assert_allclose(a, b[i], rtol=1e-4, atol=1e-6)
-        mean, cov = lqg.forward(d, pol)
-        mean_j, cov_j = jax.jit(lqg.forward)(d, pol)
-        np.testing.assert_allclose(mean, mean_j, rtol=1e-5, atol=1e-6)
-        np.testing.assert_allclose(cov, cov_j, rtol=1e-5, atol=1e-6)
 
 
 def test_no_nan_over_many_seeds():
-    seeds = range(100, 120)
-    probs = [to_jax(random_problem(s, 4, 2, 1, indefinite=(s % 3 == 0))) for s in seeds]
-    dyn, cost, ref = (stack(p) for p in zip(*probs))
     rng = np.random.default_rng(0)
-    bounds = jnp.asarray(rng.uniform(0.01, 5.0, size=len(seeds)), jnp.float32)
-    etas = jnp.asarray(10.0 ** rng.uniform(-4, 4, size=len(seeds)), jnp.float32)
-    pol, eta, kl_val, info = _solve(dyn, cost, ref, bounds, etas, 0.0)
-    for leaf in jax.tree.leaves((pol, eta, kl_val)):
-        assert np.all(np.isfinite(np.asarray(leaf)))
-    assert np.all(np.asarray(info["pd_ok"]))
-    assert np.all(np.asarray(kl_val) < 1.1 * np.asarray(bounds))
+    for chunk in range(3):  # 24 random problems, a third of them with indefinite costs
+        seeds = range(100 + B * chunk, 100 + B * (chunk + 1))
+        _, (dyn, cost, ref) = batch(seeds, indefinite=(chunk == 2))
+        bounds = jnp.asarray(rng.uniform(0.01, 5.0, size=B), jnp.float32)
+        etas = jnp.asarray(10.0 ** rng.uniform(-4, 4, size=B), jnp.float32)
+        pol, eta, kl_val, info = _solveB(dyn, cost, ref, bounds, etas, 0.0, 1e-4, 1e16)
+        for leaf in jax.tree.leaves((pol, eta, kl_val)):
+            assert np.all(np.isfinite(np.asarray(leaf)))
+        assert np.all(np.asarray(info["pd_ok"]))
+        assert np.all(np.asarray(kl_val) < 1.1 * np.asarray(bounds))

@@ -3,10 +3,14 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
-import pytest
 
 from s3g_jax.policy import networks
 from s3g_jax.types import NetworkPolicy
+
+
+def _randn(seed, shape):
+    """Test data from NumPy (cheaper than compiling a JAX random op per call)."""
+    return jnp.asarray(np.random.default_rng(seed).normal(size=shape), jnp.float32)
 
 
 def _np_spatial_softmax(fmap):
@@ -36,19 +40,20 @@ def test_spatial_softmax_matches_numpy():
 def test_mlp_policy_shapes_init_and_normalizer():
     dO, dU = 6, 2
     mod = networks.MLP(dU)
-    params = networks.init_policy(mod, jax.random.key(0), jnp.zeros(dO))
+    params = jax.jit(networks.init_policy, static_argnums=0)(mod, jax.random.key(0), jnp.zeros(dO))
     apply = networks.make_policy_apply(mod)
     assert apply == networks.make_policy_apply(networks.MLP(dU))  # hashable / equal
     kernels = params.net["params"]["hidden_0"]["kernel"]
     assert kernels.shape == (dO, 40)
     assert abs(float(jnp.std(kernels)) - 0.01) < 0.003
     assert float(jnp.abs(params.net["params"]["out"]["bias"]).max()) == 0.0
-    obs = jax.random.normal(jax.random.key(1), (20, dO)) * 3 + 5
-    out = jax.vmap(apply, in_axes=(None, 0))(params, obs)
+    obs = _randn(1, (20, dO)) * 3 + 5
+    batched = jax.jit(jax.vmap(apply, in_axes=(None, 0)))
+    out = batched(params, obs)
     assert out.shape == (20, dU)
     assert float(jnp.abs(out).max()) < 1e-2  # near-zero policy at init
 
-    norm = networks.fit_obs_normalizer(obs)
+    norm = jax.jit(networks.fit_obs_normalizer)(obs)
     normed = obs * norm.scale + norm.bias
     np.testing.assert_allclose(np.mean(normed, 0), 0.0, atol=1e-4)
     np.testing.assert_allclose(np.std(normed, 0), 1.0, atol=1e-4)
@@ -56,10 +61,12 @@ def test_mlp_policy_shapes_init_and_normalizer():
     norm_c = networks.fit_obs_normalizer(jnp.ones((5, 2)))
     np.testing.assert_allclose(norm_c.scale, 1e3)
     p2 = params._replace(obs_norm=norm)
-    np.testing.assert_allclose(apply(p2, obs[0]), mod.apply(params.net, normed[0]), atol=1e-6)
+    np.testing.assert_allclose(batched(p2, obs), jax.jit(mod.apply)(params.net, normed), atol=1e-5)
+    np.testing.assert_allclose(jax.jit(apply)(p2, obs[3]), batched(p2, obs)[3], atol=1e-6)
     # NetworkPolicy wiring
     pol = NetworkPolicy(p2, jnp.ones(dU), apply)
-    np.testing.assert_allclose(pol.mean(obs[0]), apply(p2, obs[0]))
+    np.testing.assert_allclose(jax.jit(lambda p, o: p.mean(o))(pol, obs[0]), batched(p2, obs)[0],
+                               atol=1e-6)
     # the normaliser is frozen
     mask = networks.trainable_mask(p2)
     assert mask.obs_norm.scale is False and mask.obs_norm.bias is False
@@ -72,22 +79,30 @@ def _conv_obs(image):
 
 def test_conv_policy_shapes_and_features():
     mod = networks.ConvPolicy(out_dim=2)
-    img = jax.random.uniform(jax.random.key(0), (64, 80, 3))
-    params = networks.init_policy(mod, jax.random.key(1), _conv_obs(img))
+    img = jnp.asarray(np.random.default_rng(0).uniform(size=(64, 80, 3)), jnp.float32)
+    params = jax.jit(networks.init_policy, static_argnums=0)(mod, jax.random.key(1), _conv_obs(img))
     assert params.obs_norm.scale.shape == (10,)
     apply = networks.make_policy_apply(mod)
-    assert apply(params, _conv_obs(img)).shape == (2,)
     feats_fn = networks.make_features_fn(mod)
-    f = feats_fn(params, img)
+    img_u8 = jnp.round(img * 255).astype(jnp.uint8)
+    imgs = jnp.stack([img, img[::-1]])
+
+    @jax.jit
+    def everything(p):
+        return (apply(p, _conv_obs(img)), feats_fn(p, img), feats_fn(p, img_u8),
+                jax.vmap(feats_fn, in_axes=(None, 0))(p, imgs), feats_fn(p, img[::-1]),
+                jax.vmap(apply, in_axes=(None, 0))(p, {"image": imgs, "state": jnp.zeros((2, 10))}))
+
+    out, f, f_u8, fb, f_flip, out_b = everything(params)
+    assert out.shape == (2,)
     assert f.shape == (30,)
     assert bool(jnp.all(jnp.abs(f) <= 0.5))
     # uint8 input is cast to [0, 1]
-    img_u8 = jnp.round(img * 255).astype(jnp.uint8)
-    np.testing.assert_allclose(feats_fn(params, img_u8), f, atol=1e-4)
-    # batched call = per-example calls
-    imgs = jnp.stack([img, img[::-1]])
-    fb = jax.jit(jax.vmap(feats_fn, in_axes=(None, 0)))(params, imgs)
-    np.testing.assert_allclose(fb[1], feats_fn(params, img[::-1]), atol=1e-5)
+    np.testing.assert_allclose(f_u8, f, atol=1e-4)
+    # batched calls = per-example calls
+    np.testing.assert_allclose(fb[0], f, atol=1e-5)
+    np.testing.assert_allclose(fb[1], f_flip, atol=1e-5)
+    np.testing.assert_allclose(out_b[0], out, atol=1e-6)
     # the trunk and the three conv layers' shapes
     trunk = params.net["params"]["trunk"]
     assert trunk["conv1"]["kernel"].shape == (5, 5, 3, 15)
@@ -109,7 +124,8 @@ def _blob_image(row, col, H=64, W=80):
 def test_features_track_a_bright_blob():
     """With hand-set 'pass-through' filters the feature points sit on the blob."""
     mod = networks.ConvPolicy(out_dim=2)
-    params = networks.init_policy(mod, jax.random.key(0), _conv_obs(_blob_image(30, 40)))
+    params = jax.jit(networks.init_policy, static_argnums=0)(mod, jax.random.key(0),
+                                                            _conv_obs(_blob_image(30, 40)))
     gain = 8.0
     k1 = np.zeros((5, 5, 3, 15), np.float32)
     k1[2, 2, :, :] = gain / 3.0
@@ -119,7 +135,7 @@ def test_features_track_a_bright_blob():
              "conv2": {"kernel": jnp.asarray(k23), "bias": jnp.zeros(15)},
              "conv3": {"kernel": jnp.asarray(k23), "bias": jnp.zeros(15)}}
     net = {"params": dict(params.net["params"], trunk=trunk)}
-    feats = networks.make_features_fn(mod)
+    feats = jax.jit(networks.make_features_fn(mod))
     f0 = np.asarray(feats(net, _blob_image(20, 20)))
     f1 = np.asarray(feats(net, _blob_image(20, 60)))  # moved right by 40 px
     f2 = np.asarray(feats(net, _blob_image(44, 20)))  # moved down by 24 px
@@ -131,7 +147,3 @@ def test_features_track_a_bright_blob():
     np.testing.assert_allclose(f1[1::2] - y0, 0.0, atol=0.03)
     np.testing.assert_allclose(f2[1::2] - y0, 12 / 32, atol=0.03)
     np.testing.assert_allclose(f2[0::2] - x0, 0.0, atol=0.03)
-
-
-if __name__ == "__main__":
-    pytest.main([__file__, "-q"])

@@ -101,3 +101,32 @@ def test_jit_vmap_equals_loop(vision, batch_images):
         np.testing.assert_array_equal(images[k], np.asarray(one({"target": jnp.asarray(TARGETS[k])})))
     # render_batch (kinematics only, no full forward) gives the same frames.
     np.testing.assert_array_equal(np.asarray(render.render_batch(vision, {"target": TARGETS})), images)
+
+
+def test_model_without_materials():
+    """mjx.ray alone fails without materials; render works around it. Cylinders and
+    ellipsoids render, alpha-0 geoms do not."""
+    import mujoco
+    from mujoco import mjx
+
+    xml = """<mujoco><worldbody><camera name="c" pos="0 0 1" fovy="40"/>
+    <geom type="plane" size="1 1 .1" rgba="0.2 0.2 0.2 1"/>
+    <geom type="cylinder" pos="0.1 0 0.05" size=".05 .05" rgba="1 0 0 1"/>
+    <geom type="ellipsoid" pos="-0.1 0 0.05" size=".05 .03 .02" rgba="0 1 0 1"/>
+    <geom type="box" pos="0 0.1 0.05" size=".03 .03 .03" rgba="0 0 1 0"/>
+    <body pos="0.3 0.3 0.1"><joint type="slide"/><geom type="sphere" size=".01"/></body>
+    </worldbody></mujoco>"""
+    m = mjx.put_model(mujoco.MjModel.from_xml_string(xml))
+
+    @jax.jit
+    def run(m):
+        d = mjx.camlight(m, mjx.kinematics(m, mjx.make_data(m)))
+        pts = jnp.array([[0.1, 0, 0.1], [-0.1, 0, 0.07]])  # top centres
+        return render.render(m, d, (32, 40), "c"), render.project(m, d, pts, (32, 40), "c")
+
+    img, rc = jax.tree_util.tree_map(np.asarray, run(m))
+    for color, expect in (([255, 0, 0], rc[0]), ([0, 255, 0], rc[1])):
+        r, c = np.nonzero(np.all(img == color, axis=-1))
+        assert len(r) >= 5
+        np.testing.assert_allclose([r.mean() + 0.5, c.mean() + 0.5], expect, atol=0.6)
+    assert not np.any(np.all(img == [0, 0, 255], axis=-1))  # alpha 0: invisible

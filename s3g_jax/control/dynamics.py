@@ -144,6 +144,8 @@ def condition(mu: Array, sigma: Array, dxu: int) -> tuple[Array, Array, Array]:
 
     mu: [dxu + dY]; sigma: [dxu + dY, dxu + dY]. Returns (F [dY, dxu], f [dY], cov [dY, dY] SPD).
     """
+    chex.assert_rank([mu, sigma], [1, 2])
+    chex.assert_shape(sigma, (mu.shape[0], mu.shape[0]))
     s_aa = sigma[:dxu, :dxu]
     s_ab = sigma[:dxu, dxu:]
     s_bb = sigma[dxu:, dxu:]

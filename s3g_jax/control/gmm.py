@@ -16,8 +16,8 @@ Shapes: P points of dimension D, K clusters (a static Python int). Optional per-
 contribution; ``None`` means all ones.
 
 Numerics: covariances are accumulated from centred differences (never as E[x x^T] - mu mu^T), and every
-stored covariance carries, besides the absolute ridge, a jitter of D * eps(dtype) * mean(diag(Sigma))
-(about 1e-14 relative in float64, a few 1e-6 relative in float32 for D ~ 40) so that the Cholesky
+stored covariance carries, besides the absolute ridge, a jitter of 10 eps(dtype) trace(Sigma) (about
+1e-13 relative in float64, about 1e-6 D relative to the mean variance in float32) so that the Cholesky
 factorisations of the E-step stay defined for degenerate (low-rank) clusters. A Cholesky that still fails
 falls back to a jittered one, so no NaN can enter the log-likelihoods.
 """
@@ -39,6 +39,8 @@ EM_RIDGE = 1e-6
 """Absolute ridge on the covariances after each M-step."""
 SMALL_MASS = 1e-4
 """A cluster with mass below SMALL_MASS / K is refitted with uniform weights."""
+FLOAT_JITTER = 10.0
+"""Covariances also get FLOAT_JITTER * eps(dtype) * trace(Sigma) on the diagonal (rounding guard)."""
 
 
 class GMM(NamedTuple):
@@ -61,11 +63,11 @@ def _point_weights(points: Array, weights: Optional[Array]) -> Array:
 
 
 def _regularize(sigma: Array, ridge: float) -> Array:
-    """sym(sigma) + (ridge + D eps mean(diag sigma)) I over the last two axes."""
+    """sym(sigma) + (ridge + FLOAT_JITTER eps(dtype) trace(sigma)) I over the last two axes."""
     d = sigma.shape[-1]
     sigma = _sym(sigma)
-    scale = jnp.mean(jnp.diagonal(sigma, axis1=-2, axis2=-1), axis=-1)
-    jitter = ridge + d * jnp.finfo(sigma.dtype).eps * jnp.abs(scale)
+    trace = jnp.trace(sigma, axis1=-2, axis2=-1)
+    jitter = ridge + FLOAT_JITTER * jnp.finfo(sigma.dtype).eps * jnp.abs(trace)
     return sigma + jitter[..., None, None] * jnp.eye(d, dtype=sigma.dtype)
 
 

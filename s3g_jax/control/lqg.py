@@ -87,6 +87,22 @@ def reference_cost(reference: LinearGaussianPolicy) -> tuple[Array, Array]:
     return big_p, small_p
 
 
+def _modify(cost: QuadraticCost, kl_terms, eta, entropy_weight) -> QuadraticCost:
+    """(cost + eta (-log reference)) / (eta + omega) from precomputed ``reference_cost`` terms (or None)."""
+    dtype = cost.C.dtype
+    omega = jnp.asarray(entropy_weight, dtype)
+    eta = jnp.asarray(0.0 if kl_terms is None else eta, dtype)
+    div = eta + omega
+    div = jnp.where(div > 0, div, jnp.ones_like(div))
+    big_c = cost.C / div
+    small_c = cost.c / div
+    if kl_terms is not None:
+        big_p, small_p = kl_terms
+        big_c = big_c + (eta / div) * big_p
+        small_c = small_c + (eta / div) * small_p
+    return QuadraticCost(symmetrize(big_c), small_c, cost.c0 / div)
+
+
 def modified_cost(cost: QuadraticCost, reference: Optional[LinearGaussianPolicy], eta,
                   entropy_weight) -> QuadraticCost:
     """The cost the backward pass minimises: (cost + eta (-log reference)) / (eta + omega).
@@ -94,31 +110,14 @@ def modified_cost(cost: QuadraticCost, reference: Optional[LinearGaussianPolicy]
     With ``reference`` None the KL term is absent and eta is ignored. If eta + omega is not positive the
     divisor is 1.
     """
-    dtype = cost.C.dtype
-    omega = jnp.asarray(entropy_weight, dtype)
-    eta = jnp.asarray(0.0 if reference is None else eta, dtype)
-    div = eta + omega
-    div = jnp.where(div > 0, div, jnp.ones_like(div))
-    big_c = cost.C / div
-    small_c = cost.c / div
-    if reference is not None:
-        big_p, small_p = reference_cost(reference)
-        big_c = big_c + (eta / div) * big_p
-        small_c = small_c + (eta / div) * small_p
-    return QuadraticCost(symmetrize(big_c), small_c, cost.c0 / div)
+    kl_terms = None if reference is None else reference_cost(reference)
+    return _modify(cost, kl_terms, eta, entropy_weight)
 
 
-def backward_with_status(dynamics: LinearDynamics, cost: QuadraticCost,
-                         reference: Optional[LinearGaussianPolicy], eta,
-                         entropy_weight) -> tuple[LinearGaussianPolicy, Array]:
-    """LQG backward pass; also whether every Q_uu was positive definite.
-
-    dynamics: T steps, dX, dU; cost: QuadraticCost [T, ...]; reference: LinearGaussianPolicy or None;
-    eta, entropy_weight: scalars (traced). Returns (LinearGaussianPolicy K [T, dU, dX], k [T, dU],
-    cov [T, dU, dU]; ok: bool scalar). If ok is False the policy holds NaN from the failing step on.
-    """
-    t_len, dx, du = _check(dynamics, cost, reference)
-    mcost = modified_cost(cost, reference, eta, entropy_weight)
+def _riccati(dynamics: LinearDynamics, mcost: QuadraticCost) -> tuple[LinearGaussianPolicy, Array]:
+    """Riccati recursion on an already modified cost. Returns (policy, all Q_uu positive definite)."""
+    dx = dynamics.F.shape[1]
+    du = dynamics.F.shape[2] - dx
     dtype = mcost.C.dtype
     eye_u = jnp.eye(du, dtype=dtype)
 
@@ -131,12 +130,12 @@ def backward_with_status(dynamics: LinearDynamics, cost: QuadraticCost,
         qux = qmat[dx:, :dx]
         qxu = qmat[:dx, dx:]
         chol = jnp.linalg.cholesky(quu)
-        diag = jnp.diagonal(chol)
-        ok = jnp.all(jnp.isfinite(chol)) & jnp.all(diag > 0)
-        gain = -cho_solve((chol, True), qux)
-        bias = -cho_solve((chol, True), qvec[dx:])
-        cov = symmetrize(cho_solve((chol, True), eye_u))
-        ok = ok & jnp.all(jnp.isfinite(gain)) & jnp.all(jnp.isfinite(bias)) & jnp.all(jnp.isfinite(cov))
+        # one solve for [Q_ux | q_u | I]: gains, bias and covariance
+        sol = cho_solve((chol, True), jnp.concatenate([qux, qvec[dx:, None], eye_u], axis=1))
+        gain = -sol[:, :dx]
+        bias = -sol[:, dx]
+        cov = symmetrize(sol[:, dx + 1:])
+        ok = jnp.all(jnp.isfinite(sol)) & jnp.all(jnp.diagonal(chol) > 0)
         vxx_new = symmetrize(qmat[:dx, :dx] + qxu @ gain)
         vx_new = qvec[:dx] + qxu @ bias
         return (vxx_new, vx_new), (gain, bias, cov, ok)
@@ -145,6 +144,19 @@ def backward_with_status(dynamics: LinearDynamics, cost: QuadraticCost,
     _, (gain, bias, cov, ok) = jax.lax.scan(
         step, init, (dynamics.F.astype(dtype), dynamics.f.astype(dtype), mcost.C, mcost.c), reverse=True)
     return LinearGaussianPolicy(gain, bias, cov), jnp.all(ok)
+
+
+def backward_with_status(dynamics: LinearDynamics, cost: QuadraticCost,
+                         reference: Optional[LinearGaussianPolicy], eta,
+                         entropy_weight) -> tuple[LinearGaussianPolicy, Array]:
+    """LQG backward pass; also whether every Q_uu was positive definite.
+
+    dynamics: T steps, dX, dU; cost: QuadraticCost [T, ...]; reference: LinearGaussianPolicy or None;
+    eta, entropy_weight: scalars (traced). Returns (LinearGaussianPolicy K [T, dU, dX], k [T, dU],
+    cov [T, dU, dU]; ok: bool scalar). If ok is False the policy holds NaN from the failing step on.
+    """
+    _check(dynamics, cost, reference)
+    return _riccati(dynamics, modified_cost(cost, reference, eta, entropy_weight))
 
 
 def backward(dynamics: LinearDynamics, cost: QuadraticCost, reference: Optional[LinearGaussianPolicy],
@@ -179,6 +191,27 @@ def forward(dynamics: LinearDynamics, policy: LinearGaussianPolicy) -> tuple[Arr
     return mean, cov
 
 
+def _reference_stats(reference: LinearGaussianPolicy) -> tuple[Array, Array]:
+    """(precision [T, dU, dU], logdet [T]) of the reference covariances."""
+    return _precision(reference.cov)
+
+
+def _kl_steps(mean, cov, policy, reference, ref_stats) -> Array:
+    dx = policy.K.shape[-1]
+    du = policy.K.shape[-2]
+    mu_x = mean[:, :dx]
+    sig_x = cov[:, :dx, :dx]
+    prec_ref, logdet_ref = ref_stats
+    chol_new = jnp.linalg.cholesky(policy.cov)
+    logdet_new = 2.0 * jnp.sum(jnp.log(jnp.diagonal(chol_new, axis1=-2, axis2=-1)), axis=-1)
+    dgain = policy.K - reference.K
+    dmean = jnp.einsum("tux,tx->tu", dgain, mu_x) + policy.k - reference.k
+    trace_term = jnp.einsum("tuv,tvu->t", prec_ref, policy.cov)
+    mean_term = jnp.einsum("tu,tuv,tv->t", dmean, prec_ref, dmean)
+    gain_term = jnp.einsum("tux,tuv,tvy,tyx->t", dgain, prec_ref, dgain, sig_x)
+    return 0.5 * (trace_term - du + logdet_ref - logdet_new + mean_term + gain_term)
+
+
 def kl_per_step(mean: Array, cov: Array, policy: LinearGaussianPolicy,
                 reference: LinearGaussianPolicy) -> Array:
     """Expected KL_t = E_{x_t}[KL(policy(.|x_t) || reference(.|x_t))] under the state marginal.
@@ -192,17 +225,7 @@ def kl_per_step(mean: Array, cov: Array, policy: LinearGaussianPolicy,
     _check_policy(reference, t_len, dx, du)
     chex.assert_shape(mean, (t_len, dx + du))
     chex.assert_shape(cov, (t_len, dx + du, dx + du))
-    mu_x = mean[:, :dx]
-    sig_x = cov[:, :dx, :dx]
-    prec_ref, logdet_ref = _precision(reference.cov)
-    chol_new = jnp.linalg.cholesky(policy.cov)
-    logdet_new = 2.0 * jnp.sum(jnp.log(jnp.diagonal(chol_new, axis1=-2, axis2=-1)), axis=-1)
-    dgain = policy.K - reference.K
-    dmean = jnp.einsum("tux,tx->tu", dgain, mu_x) + policy.k - reference.k
-    trace_term = jnp.einsum("tuv,tvu->t", prec_ref, policy.cov)
-    mean_term = jnp.einsum("tu,tuv,tv->t", dmean, prec_ref, dmean)
-    gain_term = jnp.einsum("tux,tuv,tvy,tyx->t", dgain, prec_ref, dgain, sig_x)
-    return 0.5 * (trace_term - du + logdet_ref - logdet_new + mean_term + gain_term)
+    return _kl_steps(mean, cov, policy, reference, _reference_stats(reference))
 
 
 def kl(mean: Array, cov: Array, policy: LinearGaussianPolicy, reference: LinearGaussianPolicy) -> Array:
@@ -247,10 +270,13 @@ def solve_with_info(dynamics: LinearDynamics, cost: QuadraticCost, reference: Li
     eta0 = jnp.clip(jnp.asarray(eta_init, dtype), lo0, hi0)
     tol = 1e-5  # relative slack of the bracket-end tests
 
+    kl_terms = reference_cost(reference)  # computed once, outside the loop
+    ref_stats = _reference_stats(reference)
+
     def attempt(eta):
-        pol, ok = backward_with_status(dynamics, cost, reference, eta, entropy_weight)
+        pol, ok = _riccati(dynamics, _modify(cost, kl_terms, eta, entropy_weight))
         mean, cov = forward(dynamics, pol)
-        kl_val = kl(mean, cov, pol, reference)
+        kl_val = jnp.sum(jnp.maximum(_kl_steps(mean, cov, pol, reference, ref_stats), 0.0))
         good = ok & jnp.isfinite(kl_val)
         return pol, good, kl_val
 

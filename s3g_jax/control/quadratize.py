@@ -71,6 +71,7 @@ def expand(cost_fn: Callable, x: Array, u: Array, *args) -> QuadraticCost:
 
 def evaluate(cost: QuadraticCost, x: Array, u: Array) -> Array:
     """Per-step value of a quadratic cost model. x: [..., T, dX]; u: [..., T, dU] -> [..., T]."""
+    chex.assert_equal_shape_prefix([x, u], x.ndim - 1)
     y = jnp.concatenate([x, u], axis=-1)
     return (0.5 * jnp.einsum("...ti,tij,...tj->...t", y, cost.C, y)
             + jnp.einsum("...ti,ti->...t", y, cost.c) + cost.c0)

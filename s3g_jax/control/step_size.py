@@ -30,6 +30,7 @@ def update_multiplier(predicted, actual, step_mult, min_mult=0.01, max_mult=10.0
     """New step multiplier from predicted and actual improvements (scalars; reference 4.6)."""
     predicted = jnp.asarray(predicted)
     actual = jnp.asarray(actual)
+    chex.assert_rank([predicted, actual], 0)
     new_mult = predicted / (2.0 * jnp.maximum(1e-4, predicted - actual))
     new_mult = jnp.clip(new_mult, 0.1, 5.0)
     return jnp.clip(new_mult * step_mult, min_mult, max_mult)

@@ -33,7 +33,7 @@ QVEL0 = np.array([-0.08228, -0.08543, 0.09761, -0.1383, -0.09925, -0.05611, -0.0
 
 def cheetah_xml(tuned: bool = True) -> str:
     if tuned:
-        option = 'iterations="4" ls_iterations="8" solver="Newton" jacobian="sparse"'
+        option = 'iterations="4" ls_iterations="8" solver="CG" jacobian="sparse"'
         geom_default = 'contype="0" conaffinity="0"'
         pairs = "\n".join(
             f'    <pair geom1="{o}" geom2="{g}"/>' for o in ("floor", "wall") for g in BODY_GEOMS

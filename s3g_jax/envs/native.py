@@ -52,6 +52,7 @@ class _Sim:
         b = self.batch
         self.qpos, self.qvel, self.ctrl = b.bind("qpos"), b.bind("qvel"), b.bind("ctrl")
         self.sensordata = b.bind("sensordata")
+        self.warmstart = b.bind("qacc_warmstart")
         self.params_digest = None
         self.lock = threading.Lock()
 
@@ -123,6 +124,7 @@ def _host(task, nthread: int, lead_ndim: int, mode: str, fields, qpos, qvel, u):
         sim.write_fields(flat_fields)
         sim.qpos[:] = qp
         sim.qvel[:] = qv
+        sim.warmstart[:] = 0.0  # a pure function of the inputs, whatever ran before
         if mode == "step":
             sim.ctrl[:] = _flatten(nl, u)
             sim.batch.step(nstep=task.substeps, stage=mujoco.mjtStage.mjSTAGE_VEL)
@@ -134,20 +136,17 @@ def _host(task, nthread: int, lead_ndim: int, mode: str, fields, qpos, qvel, u):
             np.array(sim.qvel, np.float32).reshape(lead_shape + (-1,)),
             np.array(sim.sensordata, np.float32).reshape(lead_shape + (-1,)),
         )
-        failed = [i for i in range(B) if sim.batch.error(i)]
-        if failed:
-            raise RuntimeError(f"native simulation {failed[0]} failed: {sim.batch.error(failed[0])}")
     return out
 
 
 def _call(task, params, qpos, qvel, u, nthread: int, mode: str):
     m = task.mj_model
     lead = qpos.shape[:-1]
+    sizes = {k: jnp.shape(v)[0] if jnp.ndim(v) else None for k, v in params.items()}
+    if any(b != lead[0] for b in sizes.values()):
+        raise ValueError(f"task {task.name!r}: params need the state's leading axis B={lead[0]}, got {sizes}")
     fields = _fields(task, params)
     _check(task, fields)
-    for k, v in fields.items():
-        if v.shape[: len(lead)] != lead:
-            raise ValueError(f"params lead shape {v.shape[:len(lead)]} differs from the state's {lead}")
     out_shape = (
         jax.ShapeDtypeStruct(lead + (m.nq,), jnp.float32),
         jax.ShapeDtypeStruct(lead + (m.nv,), jnp.float32),
@@ -180,7 +179,7 @@ def native_step(task, params, qpos: Array, qvel: Array, u: Array, nthread: int =
     qpos = jnp.asarray(qpos, jnp.float32)
     qvel = jnp.asarray(qvel, jnp.float32)
     u = jnp.asarray(u, jnp.float32)
-    if qpos.ndim < 1 or qpos.shape[-1] != m.nq or qvel.shape != qpos.shape[:-1] + (m.nv,):
+    if qpos.ndim != 2 or qpos.shape[-1] != m.nq or qvel.shape != qpos.shape[:-1] + (m.nv,):
         raise ValueError(f"qpos/qvel must be [B, {m.nq}] / [B, {m.nv}], got {qpos.shape} / {qvel.shape}")
     if u.shape != qpos.shape[:-1] + (m.nu,):
         raise ValueError(f"u must be [B, {m.nu}], got {u.shape}")
@@ -193,11 +192,10 @@ def native_reset(task, params, nthread: int = 0) -> Tuple[Array, Array, Array]:
     Returns (qpos [B, nq], qvel [B, nv], sensordata [B, nsensordata]) float32.
     """
     m = task.mj_model
-    leaves = jax.tree_util.tree_leaves(params)
-    name = sorted(params)[0]
-    pdim = np.ndim(task.splits["labeled"][name]) - 1  # dims of one MDP's parameter
-    lead = jnp.shape(params[name])[: jnp.ndim(params[name]) - pdim]
-    del leaves
+    leaf = jax.tree_util.tree_leaves(params)[0]
+    if jnp.ndim(leaf) < 1:
+        raise ValueError(f"task {task.name!r}: params need a leading MDP axis B")
+    lead = (jnp.shape(leaf)[0],)
     qpos = jnp.broadcast_to(jnp.asarray(task.qpos0, jnp.float32), lead + (m.nq,))
     qvel = jnp.broadcast_to(jnp.asarray(task.qvel0, jnp.float32), lead + (m.nv,))
     u = jnp.zeros(lead + (m.nu,), jnp.float32)

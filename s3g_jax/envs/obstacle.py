@@ -32,7 +32,7 @@ def obstacle_xml(tuned: bool = True) -> str:
     # Tuned for MJX: one explicit contact pair (particle-wall), sparse Jacobian, few solver
     # iterations; the untuned variant keeps MuJoCo's defaults and all-pairs collision.
     if tuned:
-        option = 'iterations="4" ls_iterations="8" solver="Newton" jacobian="sparse"'
+        option = 'iterations="4" ls_iterations="8" solver="CG" jacobian="sparse"'
         geom_default = 'contype="0" conaffinity="0"'
         pair = '<contact><pair geom1="particle" geom2="wall" condim="1" margin="0.002"/></contact>'
     else:

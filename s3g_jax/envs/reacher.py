@@ -30,7 +30,7 @@ def reacher_xml(target=MASS_TARGET, target_half=0.01, target_rgba="0.9 0.1 0.1 1
     return f"""
 <mujoco model="reacher">
   <compiler angle="radian" inertiafromgeom="true"/>
-  <option timestep="0.01" integrator="RK4" gravity="0 0 -9.81">
+  <option timestep="0.01" integrator="RK4" gravity="0 0 -9.81" jacobian="sparse">
     <flag contact="disable"/>
   </option>
   <visual><global offwidth="640" offheight="480"/></visual>

@@ -19,8 +19,8 @@ Geom types: ``mjx.ray`` intersects planes, spheres, capsules, ellipsoids, boxes
 and meshes; it silently skips cylinders, which this module intersects itself, so
 cylinders render too. Height fields, SDFs and flexes are not rendered.
 
-Note: ``mjx.ray`` needs the model to define at least one material (it indexes
-``mat_rgba`` with every geom's material id).
+``mjx.ray`` alone fails on a model without materials (it indexes ``mat_rgba`` with
+every geom's material id); ``cast`` works around it, so any model renders.
 """
 
 from __future__ import annotations
@@ -161,6 +161,10 @@ def cast(m: mjx.Model, d: Any, pnt: Array, vecs: Array, geomgroup: Sequence[int]
          flg_static: bool = True) -> Tuple[Array, Array]:
     """First hits of the rays from pnt [3] along vecs [N, 3]: distance [N] (-1 for none)
     and geom id [N] (-1 for none). Supports every type ``mjx.ray`` does, plus cylinders."""
+    if np.shape(m.mat_rgba)[0] == 0:
+        # mjx.ray indexes mat_rgba with each geom's material id (-1 for none), which
+        # fails on an empty table: give it one opaque dummy row, never selected otherwise.
+        m = m.replace(mat_rgba=jnp.ones((1, 4), jnp.float32))
     dist, gid = jax.vmap(lambda v: mjx.ray(m, d, pnt, v, tuple(geomgroup), flg_static))(vecs)
     dist = jnp.where(gid < 0, jnp.inf, dist)
     keep = _geom_filter(m, geomgroup, flg_static)

@@ -18,6 +18,8 @@ from typing import Any, Callable, Optional
 import chex
 import jax
 import jax.numpy as jnp
+
+from s3g_jax import linalg
 import optax
 
 from s3g_jax.policy import networks
@@ -46,9 +48,7 @@ def lg_targets(policy: LinearGaussianPolicy, x: Array) -> tuple[Array, Array]:
     chex.assert_shape(x, (None, T, dX))
     N = x.shape[0]
     mean = jnp.einsum("tux,ntx->ntu", policy.K, x) + policy.k[None]
-    chol = jnp.linalg.cholesky(policy.cov)
-    eye = jnp.broadcast_to(jnp.eye(dU, dtype=policy.cov.dtype), policy.cov.shape)
-    prec = symmetrize(jax.vmap(lambda L, I: jax.scipy.linalg.cho_solve((L, True), I))(chol, eye))
+    prec = linalg.spd_inverse(policy.cov)
     return mean, jnp.broadcast_to(prec[None], (N, T, dU, dU))
 
 

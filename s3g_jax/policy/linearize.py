@@ -19,6 +19,8 @@ import chex
 import jax
 import jax.numpy as jnp
 
+from s3g_jax import linalg
+
 from s3g_jax.types import LinearGaussianPolicy, symmetrize
 
 Array = jax.Array
@@ -45,8 +47,8 @@ def _condition(mu: Array, sigma: Array, dX: int, regularization: float):
     sxx = sigma[:dX, :dX] + regularization * jnp.eye(dX, dtype=sigma.dtype)
     sxu = sigma[:dX, dX:]
     suu = sigma[dX:, dX:]
-    L = jnp.linalg.cholesky(sxx)
-    K = jax.scipy.linalg.cho_solve((L, True), sxu).T  # Sux Sxx^-1
+    L = linalg.cholesky(sxx)
+    K = linalg.cho_solve(L, sxu).T  # Sux Sxx^-1
     k = mu[dX:] - K @ mu[:dX]
     cov = symmetrize(suu - K @ sxx @ K.T)
     return K, k, cov

@@ -71,9 +71,11 @@ class _FeatureMLP(nn.Module):
                         bias_init=nn.initializers.zeros, name="feat")(h)
 
 
-def _freeze_wu(module: nn.Module) -> None:
-    # Store wu as a tuple of floats so the module stays hashable (jit static args).
-    object.__setattr__(module, "wu", tuple(float(w) for w in np.ravel(np.asarray(module.wu, np.float64))))
+def _freeze_fields(module: nn.Module) -> None:
+    # Store array/list fields as tuples so the module stays hashable (jit static args).
+    wu = np.ravel(np.asarray(module.wu, np.float64))
+    object.__setattr__(module, "wu", tuple(float(w) for w in wu))
+    object.__setattr__(module, "hidden", tuple(int(h) for h in module.hidden))
 
 
 def _action_cost(wu: Sequence[float], u: Array) -> Array:
@@ -100,7 +102,7 @@ class CostNet(nn.Module):
     init_std: float = 0.01
 
     def __post_init__(self):
-        _freeze_wu(self)
+        _freeze_fields(self)
         super().__post_init__()
 
     def setup(self):
@@ -134,7 +136,7 @@ class VisionCostNet(nn.Module):
     train_conv: bool = False
 
     def __post_init__(self):
-        _freeze_wu(self)
+        _freeze_fields(self)
         super().__post_init__()
 
     def setup(self):

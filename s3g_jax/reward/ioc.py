@@ -23,6 +23,8 @@ from typing import Any, NamedTuple
 import chex
 import jax
 import jax.numpy as jnp
+
+from s3g_jax import linalg
 import optax
 
 from s3g_jax.reward.cost_net import CostFns
@@ -46,9 +48,9 @@ def _gaussian_action_loglik(x: Array, u: Array, K: Array, k: Array, cov: Array) 
     """
     dU = u.shape[-1]
     r = u - jnp.einsum("tux,tx->tu", K, x) - k
-    L = jnp.linalg.cholesky(cov)
-    z = jax.vmap(lambda Lt, rt: jax.scipy.linalg.solve_triangular(Lt, rt, lower=True))(L, r)
-    logdet = 2.0 * jnp.sum(jnp.log(jnp.diagonal(L, axis1=-2, axis2=-1)), axis=-1)
+    L = linalg.cholesky(cov)
+    z = linalg.solve_lower(L, r)
+    logdet = linalg.logdet_from_cholesky(L)
     return jnp.sum(-0.5 * jnp.sum(z * z, axis=-1) - 0.5 * logdet - 0.5 * dU * _LOG_2PI)
 
 

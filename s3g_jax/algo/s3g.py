@@ -1,0 +1,260 @@
+"""Semi-supervised skill generalization (paper Algorithm 1): ONE compiled function per iteration.
+
+    demos = s3g.make_demos(task, rl_policy, key, num_demos)          # D_piRL, labeled MDPs
+    algo = s3g.S3G(task, config, demos)
+    state = algo.init(key)
+    state, metrics = algo.iteration(state)                            # lines 5 to 8
+
+One iteration:
+  5. run the current policy in the unlabeled MDPs (no reward is measured there);
+  6. append the samples to D_samp (a fixed-capacity archive), and the controller that
+     produced them (the LG controller, or the network's local linearisation) to the
+     proposal archive, weighted by the number of samples it produced;
+  7. update the learned reward by Eq. 3: refresh every archived trajectory's log q
+     under the mixture of all proposals (the demonstrations' included), then a fixed
+     number of Adam steps on the importance-sampled max-ent IRL loss;
+  8. update the policy by MDGPS with the learned reward (Eq. 4).
+
+The information barrier: nothing here receives the task's true cost. Samples in the
+unlabeled MDPs are drawn with ``labeled=False`` (they carry no cost), and the cost
+the optimiser sees is the learned one. The demonstrations come from the labeled MDPs.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, NamedTuple, Optional, Tuple
+
+import jax
+import jax.numpy as jnp
+import optax
+
+from s3g_jax import rollout
+from s3g_jax.algo import mdgps
+from s3g_jax.envs.base import Task
+from s3g_jax.reward import cost_net, ioc
+from s3g_jax.types import LinearGaussianPolicy, NetworkPolicy, Trajectories
+
+Array = jax.Array
+
+
+@dataclasses.dataclass(frozen=True)
+class IOCConfig:
+    """The reward update (reference 4.11): network, minibatches, steps per iteration."""
+
+    iterations: int = 1000  # Adam steps per S3G iteration
+    demo_batch_size: int = 5
+    sample_batch_size: int = 5
+    learning_rate: float = 1e-3
+    mono_weight: float = 100.0  # the original's monotonic regulariser (0 switches it off)
+    hidden: Tuple[int, ...] = (42, 42)
+    feature_dim: int = 42
+    wu: float = 1e-3  # fixed action weight of the learned cost
+    seed: int = 1
+
+    def validate(self) -> "IOCConfig":
+        for f in ("iterations", "demo_batch_size", "sample_batch_size"):
+            if getattr(self, f) < 1:
+                raise ValueError(f"config field {f!r}: must be >= 1 (got {getattr(self, f)!r})")
+        if self.learning_rate <= 0:
+            raise ValueError(f"config field 'learning_rate': must be > 0 (got {self.learning_rate!r})")
+        if self.mono_weight < 0 or self.wu < 0:
+            raise ValueError("config fields 'mono_weight' and 'wu' must be >= 0")
+        return self
+
+
+class Demos(NamedTuple):
+    """D_piRL: the RL policy's samples in the labeled MDPs, filtered by success.
+
+    obs: the learned reward's observations [Nd, T, dO]; x [Nd, T, dX]; u [Nd, T, dU];
+    valid [Nd] (succeeded); proposals: the LG controllers (or linearisations of the RL
+    network) that produced them, one per labeled MDP [Ml, ...]; counts [Ml] (valid demos of each).
+    """
+
+    obs: Array
+    x: Array
+    u: Array
+    valid: Array
+    proposals: LinearGaussianPolicy
+    counts: Array
+
+
+class S3GState(NamedTuple):
+    policy: mdgps.MDGPSState
+    cost_params: Any
+    cost_opt_state: Any
+    samples: ioc.SampleArchive
+    demos: ioc.SampleArchive
+    proposals: LinearGaussianPolicy  # [K_cap, T, ...]
+    proposal_counts: Array  # [K_cap]
+    num_proposals: Array  # int32
+
+
+def reward_obs(task: Task, x: Array, context: Array) -> Array:
+    """The learned reward's observation of ONE state: x itself, or for the vision task the
+    robot state and the frozen image features (``context``) of that MDP."""
+    if task.image_shape is None:
+        return x
+    obs = task.observe_x(x, task._dummy_image())
+    return jnp.concatenate([obs["state"], context], axis=-1)
+
+
+def learned_cost(task: Task, fns: cost_net.CostFns):
+    """The learned reward as the optimiser's cost ``cost(x, u, t, cost_params, context)``."""
+
+    def cost(x, u, t, cost_params, context):
+        del t
+        return fns.step_cost(cost_params, reward_obs(task, x, context), u)
+
+    return cost
+
+
+def trajectory_reward_obs(task: Task, x: Array, context: Array) -> Array:
+    """x [M, N, T, dX], context [M, dC] -> reward observations [M, N, T, dO]."""
+    return jax.vmap(lambda xm, cm: jax.vmap(jax.vmap(lambda xt: reward_obs(task, xt, cm)))(xm))(x, context)
+
+
+def sampling_proposals(algo: mdgps.MDGPS, state: mdgps.MDGPSState, traj: Trajectories) -> LinearGaussianPolicy:
+    """The LG densities that produced ``traj`` [M, ...]: the controllers when they sampled, or
+    the network's local linear-Gaussian fit (with its variance) when it did."""
+    if not algo.uses_net:
+        return state.traj
+    lin = algo.linearize(state.policy, state.policy_var, traj)
+    use_net = jnp.logical_and(algo.config.sample_on_policy, state.itr > 0)
+    return jax.tree.map(lambda a, b: jnp.where(use_net, a, b), lin, state.traj)
+
+
+def make_demos(task: Task, algo_rl: mdgps.MDGPS, state_rl: mdgps.MDGPSState, key: Array, num_demos: int,
+               context_fn=None) -> Tuple[Demos, Trajectories]:
+    """Sample ``num_demos`` noisy rollouts of the RL policy in each labeled MDP and keep the
+    successful ones (the original's filter, with the task's success test).
+
+    Returns the demos and the raw labeled trajectories (with their true cost, which reward
+    regression may use: they come from labeled MDPs).
+    """
+    policy = algo_rl.final_policy(state_rl)
+    traj = rollout.sample(task, algo_rl.params, policy, key, num_demos, labeled=True,
+                          smooth_noise=algo_rl.config.smooth_noise, noise_sigma=algo_rl.config.noise_sigma,
+                          backend=algo_rl.config.backend)
+    if algo_rl.uses_net:
+        proposals = algo_rl.linearize(state_rl.policy, state_rl.policy_var, traj)
+    else:
+        proposals = state_rl.traj
+    context = jnp.zeros((algo_rl.M, 0)) if context_fn is None else context_fn(traj)
+    ok = jax.vmap(jax.vmap(task.success))(traj.x)  # [Ml, Nd]
+    obs = trajectory_reward_obs(task, traj.x, context)
+    flat = lambda a: a.reshape((-1,) + a.shape[2:])
+    demos = Demos(obs=flat(obs), x=flat(traj.x), u=flat(traj.u), valid=flat(ok), proposals=proposals,
+                  counts=jnp.sum(ok, axis=1).astype(jnp.float32))
+    return demos, traj
+
+
+class S3G:
+    """S3G in the unlabeled MDPs of ``task``.
+
+    Args:
+      task: the MDP family.
+      config: MDGPS settings of the policy update in the unlabeled MDPs.
+      ioc_config: the reward update.
+      demos: D_piRL (``make_demos``).
+      params: the unlabeled MDPs (default ``task.unlabeled()``).
+      context_fn: per-condition context of the learned reward (vision: frozen image features).
+      policy_init: optional initial policy: an ``MDGPSState`` field override function
+        ``(state) -> state`` (e.g. start from the RL controller, as the paper does for the cheetah).
+      cost_module: optional pre-built cost network (default ``CostNet``).
+      cost_params_init: optional initial cost parameters (reward regression passes its fit
+        and sets ``ioc_config=None``: the cost is then frozen).
+    """
+
+    def __init__(self, task: Task, config: mdgps.MDGPSConfig, ioc_config: Optional[IOCConfig], demos: Demos,
+                 params=None, context_fn=None, policy_init=None, cost_module=None, cost_params_init=None):
+        self.task = task
+        self.ioc_config = None if ioc_config is None else ioc_config.validate()
+        self.demos = demos
+        params = task.unlabeled() if params is None else params
+        dO = demos.obs.shape[-1]
+        wu = (self.ioc_config.wu if self.ioc_config is not None else 1e-3,) * task.dU
+        self.module = cost_module or cost_net.CostNet(wu=wu, hidden=tuple(
+            (self.ioc_config or IOCConfig()).hidden), feature_dim=(self.ioc_config or IOCConfig()).feature_dim)
+        self.fns = cost_net.make_cost_fns(self.module)
+        self.algo = mdgps.MDGPS(task, params, config, cost=learned_cost(task, self.fns), labeled=False,
+                                context_fn=context_fn)
+        self.policy_init = policy_init
+        self.cost_params_init = cost_params_init
+        self.optimizer = optax.adam((self.ioc_config or IOCConfig()).learning_rate)
+        M, N = self.algo.M, config.num_samples
+        self.sample_capacity = config.iterations * M * N
+        self.proposal_capacity = demos.proposals.K.shape[0] + config.iterations * M
+        self.dO = dO
+        self.iteration = jax.jit(self._iteration)
+
+    def init(self, key: Array) -> S3GState:
+        task, algo = self.task, self.algo
+        k_pol, k_cost = jax.random.split(key)
+        pstate = algo.init(k_pol)
+        if self.policy_init is not None:
+            pstate = self.policy_init(pstate)
+        if self.cost_params_init is not None:
+            cost_params = self.cost_params_init
+        else:
+            seed = (self.ioc_config or IOCConfig()).seed
+            cost_params = cost_net.init_cost(self.module, jax.random.PRNGKey(seed), jnp.zeros(self.dO),
+                                             jnp.zeros(task.dU))
+        T = task.T
+        samples = ioc.empty_archive(self.sample_capacity, jnp.zeros((T, self.dO)), jnp.zeros((T, task.dU)),
+                                    jnp.zeros((T, task.dX)))
+        d = self.demos
+        demos = ioc.SampleArchive(d.obs, d.u, d.x, jnp.zeros(d.valid.shape), d.valid,
+                                  jnp.asarray(d.valid.shape[0], jnp.int32))
+        Kcap, Kd = self.proposal_capacity, d.proposals.K.shape[0]
+        pad = lambda a: jnp.concatenate([a, jnp.broadcast_to(a[:1], (Kcap - Kd,) + a.shape[1:])], axis=0)
+        proposals = jax.tree.map(pad, d.proposals)
+        counts = jnp.zeros((Kcap,)).at[:Kd].set(d.counts)
+        return S3GState(pstate, cost_params, self.optimizer.init(cost_params), samples, demos, proposals,
+                        counts, jnp.asarray(Kd, jnp.int32))
+
+    def reward_update(self, state: S3GState, key: Array) -> Tuple[S3GState, dict]:
+        """Eq. 3: refresh log q of every archived trajectory, then the Adam steps."""
+        c = self.ioc_config
+        samples = ioc.refresh_log_q(state.samples, state.proposals, state.proposal_counts)
+        demos = ioc.refresh_log_q(state.demos, state.proposals, state.proposal_counts)
+        params, opt_state, m = ioc.ioc_update(
+            state.cost_params, state.cost_opt_state, self.optimizer, self.fns, demos, samples, key,
+            c.iterations, c.demo_batch_size, c.sample_batch_size, c.mono_weight)
+        metrics = {k: v[-1] for k, v in m.items()}
+        return state._replace(cost_params=params, cost_opt_state=opt_state, samples=samples, demos=demos), metrics
+
+    def _iteration(self, state: S3GState) -> Tuple[S3GState, dict]:
+        algo = self.algo
+        # 5. run the policy in the unlabeled MDPs (no reward)
+        pstate, traj = algo.sample(state.policy)
+        assert traj.cost is None, "unlabeled samples must carry no cost"
+        # 6. append to D_samp, and the proposals that produced them
+        M, N = algo.M, algo.config.num_samples
+        proposals_now = sampling_proposals(algo, state.policy, traj)
+        idx = state.num_proposals + jnp.arange(M)
+        proposals = jax.tree.map(lambda buf, new: buf.at[idx].set(new), state.proposals, proposals_now)
+        counts = state.proposal_counts.at[idx].set(float(N))
+        context = algo.context(traj)
+        obs = trajectory_reward_obs(self.task, traj.x, context)
+        flat = lambda a: a.reshape((-1,) + a.shape[2:])
+        samples = ioc.append(state.samples, flat(obs), flat(traj.u), flat(traj.x))
+        state = state._replace(samples=samples, proposals=proposals, proposal_counts=counts,
+                               num_proposals=state.num_proposals + M)
+        prev_cost_params = state.cost_params
+        key, k_ioc = jax.random.split(pstate.key)
+        pstate = pstate._replace(key=key)
+        # 7. reward update (Eq. 3); reward regression keeps its cost frozen
+        ioc_metrics = {}
+        if self.ioc_config is not None:
+            state, ioc_metrics = self.reward_update(state, k_ioc)
+        # 8. policy update with the learned reward (Eq. 4)
+        pstate, metrics = algo.update(pstate, traj, state.cost_params, prev_cost_params)
+        metrics.update({"ioc_" + k: v for k, v in ioc_metrics.items()})
+        finite = jnp.logical_and(metrics["finite"], jnp.all(jnp.array(
+            [jnp.all(jnp.isfinite(a)) for a in jax.tree.leaves(state.cost_params)])))
+        metrics["finite"] = finite
+        return state._replace(policy=pstate), metrics
+
+    def final_policy(self, state: S3GState):
+        return self.algo.final_policy(state.policy)
