@@ -262,8 +262,11 @@ def markdown(results: List[Dict]) -> str:
         lines.append(f"\n### {task}: control steps / s (simulator steps / s = x {sub})\n")
         lines.append("| backend | " + " | ".join(f"N={n}" for n in sizes) + " | compile s (max) |")
         lines.append("|---|" + "---:|" * (len(sizes) + 1))
-        order = lambda v: (["mjx", "mjx_", "native", "rollout"].index(
-            next(p for p in ("mjx_", "mjx", "native", "rollout") if v.startswith(p))), v)
+        def order(v):
+            kind = next(p for p in ("mjx_", "mjx", "native", "rollout") if v.startswith(p))
+            digits = "".join(ch for ch in v if ch.isdigit())
+            return (["mjx", "mjx_", "native", "rollout"].index(kind), int(digits or 0))
+
         for variant in sorted(dict.fromkeys(r["variant"] for r in rs), key=order):
             row = {r["N"]: r for r in rs if r["variant"] == variant}
             cells = [f"{row[n]['control_steps_per_s']:,.0f}" if n in row else "" for n in sizes]

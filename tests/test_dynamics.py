@@ -170,7 +170,7 @@ def test_update_prior_buffer_and_warm_start():
     assert float(p3.n_init) == 5 * (T - 1)  # warm start keeps N_init of the fresh init
     # the buffered prior's mixture equals EM run on the valid points only
     pts = dynamics.transition_points(j(newest), p3.buffer_u).reshape(-1, 2 * dX + dU)
-    ref, _ = gmm.fit(pts, p2.gmm, ITERS)
+    ref, _ = jax.jit(gmm.fit, static_argnums=2)(pts, p2.gmm, ITERS)
     for a, b in zip(ref, p3.gmm):
         np.testing.assert_allclose(a, b, rtol=1e-3, atol=1e-4)
     # another cluster count: fresh init on the 8 stored trajectories

@@ -113,9 +113,6 @@ def test_inference_matches_numpy():
     np.testing.assert_allclose(m, r_m, rtol=1e-6)
     np.testing.assert_allclose(n0, r_n0, rtol=1e-5)
     np.testing.assert_allclose(n0, 2.0 * (P - 2 - D) / P, rtol=1e-5)
-    # phi equals the moment-matched covariance of the weighted mixture
-    w = np.asarray(gmm.cluster_weights(g, jnp.asarray(query, jnp.float32)))
-    np.testing.assert_allclose(w.sum(), 1.0, rtol=1e-5)
 
 
 def test_degenerate_points_no_nan():

@@ -91,6 +91,8 @@ class MDGPSConfig:
     policy_seed: int = 0
     sample_on_policy: bool = True
     linearization: str = "jacobian"
+    freeze_conv: bool = False  # image policy: S-steps train the fully connected layers only
+    refit_obs_norm: bool = True  # fit the observation normaliser on the first samples
     # sampling
     smooth_noise: bool = True
     noise_sigma: float = 2.0
@@ -154,8 +156,13 @@ def true_cost(task: Task) -> CostFn:
     return cost
 
 
-def _zeros_like_tree(tree):
-    return jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), tree)
+def commit(tree):
+    """Place a state on the default device explicitly.
+
+    The outputs of a jitted step are committed to a device; a freshly built state is not,
+    and jit would compile the step a second time for the committed state of iteration 1.
+    """
+    return jax.device_put(tree, jax.devices()[0])
 
 
 class MDGPS:
@@ -235,10 +242,11 @@ class MDGPS:
             opt_state = self.optimizer.init(policy)
         else:
             policy, opt_state = None, None
-        return MDGPSState(
+        state = MDGPSState(
             itr=jnp.zeros((), jnp.int32), key=key, traj=traj, eta=jnp.ones((M,)), step_mult=jnp.ones((M,)),
             dyn_prior=prior, policy=policy, opt_state=opt_state,
             policy_var=jnp.full((dU,), 0.1, jnp.float32), prev=prev)
+        return commit(state)
 
     def example_obs(self):
         task = self.task
@@ -311,9 +319,10 @@ class MDGPS:
         mean, prec = jax.vmap(distill_lib.lg_targets)(traj_lg, traj.x)  # [M, N, T, dU], [..., dU, dU]
         rows = lambda a: a.reshape((-1,) + a.shape[3:])
         obs = jax.tree.map(rows, self._rows_obs(traj))
+        trainable = networks.trainable_mask(policy, frozen=("trunk",) if c.freeze_conv else ())
         policy, opt_state, m = distill_lib.distill(
             policy, opt_state, self.optimizer, self.apply_fn, obs, rows(mean), rows(prec), key,
-            c.policy_iterations, c.policy_batch_size, c.policy_weight_decay)
+            c.policy_iterations, c.policy_batch_size, c.policy_weight_decay, trainable)
         var = distill_lib.policy_variance(rows(prec))
         return policy, opt_state, var, m["data_loss"][-1] if c.policy_iterations > 0 else jnp.zeros(())
 
@@ -336,7 +345,7 @@ class MDGPS:
         # initial controllers into the network before the first C-step so that the KL
         # reference (the network's linearisation) is the initial controller; we use the
         # initial controller as the first reference directly (docs/fidelity.md).
-        if self.uses_net:
+        if self.uses_net and c.refit_obs_norm:
             flat_state_obs = (traj.obs["state"] if isinstance(traj.obs, dict) else traj.obs)
             flat_state_obs = flat_state_obs.reshape(-1, flat_state_obs.shape[-1])
             norm = networks.fit_obs_normalizer(flat_state_obs)

@@ -210,8 +210,8 @@ class S3G:
         pad = lambda a: jnp.concatenate([a, jnp.broadcast_to(a[:1], (Kcap - Kd,) + a.shape[1:])], axis=0)
         proposals = jax.tree.map(pad, d.proposals)
         counts = jnp.zeros((Kcap,)).at[:Kd].set(d.counts)
-        return S3GState(pstate, cost_params, self.optimizer.init(cost_params), samples, demos, proposals,
-                        counts, jnp.asarray(Kd, jnp.int32))
+        return mdgps.commit(S3GState(pstate, cost_params, self.optimizer.init(cost_params), samples, demos,
+                                     proposals, counts, jnp.asarray(Kd, jnp.int32)))
 
     def reward_update(self, state: S3GState, key: Array) -> Tuple[S3GState, dict]:
         """Eq. 3: refresh log q of every archived trajectory, then the Adam steps."""

@@ -11,7 +11,8 @@ Reference 4.7. Per condition one ``DynamicsPrior`` is carried across iterations:
    Sigma = (N E + Phi + N m / (N + m) (mu - mu0)(mu - mu0)^T) / (N + n0), symmetrised, plus a diagonal
    ridge ``regularization * I`` on the (x, u) block; conditioning gives
    F_t = Sigma_{x', xu} Sigma_{xu, xu}^-1, f_t = mu_x' - F_t mu_xu,
-   cov_t = Sigma_{x'x'} - F_t Sigma_{xu, xu} F_t^T (symmetrised, eigenvalues floored so it is SPD).
+   cov_t = Sigma_{x'x'} - F_t Sigma_{xu, xu} F_t^T (symmetrised; if rounding left it not positive
+   definite, the smallest diagonal jitter of 1e-6, 1e-4, 1e-2 times its mean variance that fixes it).
    Without a prior it is the ridge regression Sigma = E. The last step's F, f are zero (its cov repeats
    step T-2 so every cov is SPD).
 3. Initial state: x0_mean = mean x_0; x0_cov = diag(max(var x_0, initial_state_var)), plus, with a prior,
@@ -29,8 +30,8 @@ from typing import NamedTuple, Optional
 import chex
 import jax
 import jax.numpy as jnp
-from jax.scipy.linalg import cho_solve
 
+from s3g_jax import linalg
 from s3g_jax.control import gmm as gmm_lib
 from s3g_jax.types import LinearDynamics
 
@@ -60,7 +61,7 @@ class DynamicsPrior(NamedTuple):
 
 
 def default_num_clusters(num_trajectories: int, T: int, min_samples_per_cluster: int = 20,
-                 max_clusters: int = 50) -> int:
+                         max_clusters: int = 50) -> int:
     """The original's cluster count max(2, min(max_clusters, floor(N (T-1) / min_samples_per_cluster)))."""
     return max(2, min(max_clusters, (num_trajectories * (T - 1)) // min_samples_per_cluster))
 
@@ -78,6 +79,9 @@ def update_prior(prior: Optional[DynamicsPrior], key: Array, x: Array, u: Array,
     prior: the previous ``DynamicsPrior`` or None (first iteration); key: PRNG key (used only for a fresh
     init); x: [N, T, dX]; u: [N, T, dU]; num_clusters: K (static); num_iters: EM iterations (static);
     capacity: buffer size B (static; ignored when ``prior`` is given, whose buffer fixes it).
+    The mixture is warm-started from ``prior.gmm`` when it has K clusters (N_init is then kept), else
+    freshly initialised on the stored points (N_init = their number). x0_mean / x0_var are taken over the
+    stored trajectories (the current ones included), the initial-state prior of ``fit``.
     """
     chex.assert_rank([x, u], 3)
     chex.assert_equal_shape_prefix([x, u], 2)
@@ -119,24 +123,47 @@ def _sym(a: Array) -> Array:
     return 0.5 * (a + jnp.swapaxes(a, -1, -2))
 
 
-def _spd_cholesky(a: Array) -> Array:
-    """Lower Cholesky factor of an SPD matrix, with a jittered retry if float rounding breaks it."""
+def _jittered_cholesky(a: Array, scale: Array, rels: tuple) -> tuple[Array, Array]:
+    """Cholesky of a + (rel scale + 1e-12) I for the first rel of the ladder ``rels`` that succeeds.
+
+    a: [d, d] symmetric; scale: scalar. Returns (lower factor, the jittered matrix). A ``while_loop``
+    tries the ladder in order, so only as many factorisations run as needed (one, normally).
+    """
     d = a.shape[-1]
     eye = jnp.eye(d, dtype=a.dtype)
-    scale = jnp.maximum(jnp.abs(jnp.trace(a)) / d, jnp.finfo(a.dtype).tiny)
-    chol = jnp.linalg.cholesky(a)
-    for rel in (1e-6, 1e-3):  # static unrolled retries
-        retry = jnp.linalg.cholesky(a + rel * scale * eye)
-        chol = jnp.where(jnp.all(jnp.isfinite(chol)), chol, retry)
-    return chol
+    ladder = jnp.asarray(rels, a.dtype)
+    scale = jnp.abs(scale)
+
+    def attempt(i):
+        cand = a + (ladder[i] * scale + 1e-12) * eye
+        chol = linalg.cholesky(cand)
+        ok = jnp.all(jnp.isfinite(chol)) & jnp.all(jnp.diagonal(chol) > 0)
+        return cand, chol, ok
+
+    def cond(state):
+        i, _, _, ok = state
+        return (~ok) & (i < len(rels))
+
+    def body(state):
+        i = state[0]
+        cand, chol, ok = attempt(i)
+        return i + 1, cand, chol, ok
+
+    init = (jnp.zeros((), jnp.int32), a, jnp.full_like(a, jnp.nan), jnp.zeros((), bool))
+    _, cand, chol, _ = jax.lax.while_loop(cond, body, init)
+    return chol, cand
 
 
-def _floor_eigenvalues(a: Array, scale: Array, rel: float = 1e-6) -> Array:
-    """Symmetric ``a`` with eigenvalues floored at rel * scale (+ a tiny absolute floor)."""
-    evals, evecs = jnp.linalg.eigh(_sym(a))
-    floor = rel * jnp.abs(scale) + 1e-12
-    evals = jnp.maximum(evals, floor)
-    return _sym((evecs * evals[None, :]) @ evecs.T)
+def _spd_cholesky(a: Array) -> Array:
+    """Lower Cholesky factor of an SPD matrix, with jittered retries if float rounding breaks it."""
+    scale = jnp.trace(a) / a.shape[-1]
+    return _jittered_cholesky(a, scale, (0.0, 1e-6, 1e-3))[0]
+
+
+def _make_spd(a: Array, scale: Array) -> Array:
+    """Symmetric ``a`` plus the smallest jitter of the ladder (0, 1e-6, 1e-4, 1e-2) * scale + 1e-12 for
+    which its Cholesky factorisation succeeds (the floor 1e-12 keeps an exactly zero matrix SPD)."""
+    return _jittered_cholesky(_sym(a), scale, (0.0, 1e-6, 1e-4, 1e-2))[1]
 
 
 def condition(mu: Array, sigma: Array, dxu: int) -> tuple[Array, Array, Array]:
@@ -150,11 +177,11 @@ def condition(mu: Array, sigma: Array, dxu: int) -> tuple[Array, Array, Array]:
     s_ab = sigma[:dxu, dxu:]
     s_bb = sigma[dxu:, dxu:]
     chol = _spd_cholesky(s_aa)
-    fmat = cho_solve((chol, True), s_ab).T  # [dY, dxu]
+    fmat = linalg.cho_solve(chol, s_ab).T  # [dY, dxu]
     fvec = mu[dxu:] - fmat @ mu[:dxu]
     cov = s_bb - fmat @ s_aa @ fmat.T
     dy = s_bb.shape[0]
-    cov = _floor_eigenvalues(cov, jnp.trace(s_bb) / dy)
+    cov = _make_spd(cov, jnp.trace(s_bb) / dy)
     return fmat, fvec, cov
 
 

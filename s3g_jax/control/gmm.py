@@ -19,7 +19,8 @@ Numerics: covariances are accumulated from centred differences (never as E[x x^T
 stored covariance carries, besides the absolute ridge, a jitter of 10 eps(dtype) trace(Sigma) (about
 1e-13 relative in float64, about 1e-6 D relative to the mean variance in float32) so that the Cholesky
 factorisations of the E-step stay defined for degenerate (low-rank) clusters. A Cholesky that still fails
-falls back to a jittered one, so no NaN can enter the log-likelihoods.
+falls back to a diagonal factor, so no NaN can enter the log-likelihoods. Factorisations and triangular
+solves use the loop-based ``s3g_jax.linalg`` (batched LAPACK calls can deadlock on small CPU hosts).
 """
 
 from __future__ import annotations
@@ -29,7 +30,8 @@ from typing import NamedTuple, Optional
 import chex
 import jax
 import jax.numpy as jnp
-from jax.scipy.linalg import solve_triangular
+
+from s3g_jax import linalg
 
 Array = jax.Array
 
@@ -72,15 +74,13 @@ def _regularize(sigma: Array, ridge: float) -> Array:
 
 
 def _safe_cholesky(sigma: Array) -> Array:
-    """Lower Cholesky factor of one SPD matrix [D, D], with a jittered retry if it fails."""
+    """Lower Cholesky factor of one SPD matrix [D, D]; if it fails, a diagonal stand-in (no NaN)."""
     d = sigma.shape[-1]
-    eye = jnp.eye(d, dtype=sigma.dtype)
-    chol = jnp.linalg.cholesky(sigma)
+    chol = linalg.cholesky(sigma)
     scale = jnp.maximum(jnp.abs(jnp.trace(sigma)) / d, jnp.finfo(sigma.dtype).tiny)
-    retry = jnp.linalg.cholesky(sigma + (1e-4 * scale + EM_RIDGE) * eye)
     diag_only = jnp.diag(jnp.sqrt(jnp.abs(jnp.diagonal(sigma)) + 1e-4 * scale + EM_RIDGE))
-    chol = jnp.where(jnp.all(jnp.isfinite(chol)), chol, retry)
-    return jnp.where(jnp.all(jnp.isfinite(chol)), chol, diag_only)
+    ok = jnp.all(jnp.isfinite(chol)) & jnp.all(jnp.diagonal(chol) > 0)
+    return jnp.where(ok, chol, diag_only)
 
 
 def log_joint(gmm: GMM, points: Array) -> Array:
@@ -93,9 +93,11 @@ def log_joint(gmm: GMM, points: Array) -> Array:
     chex.assert_shape(points, (None, d))
     chol = jax.vmap(_safe_cholesky)(gmm.sigma)  # [K, D, D]
     logdet = 2.0 * jnp.sum(jnp.log(jnp.diagonal(chol, axis1=-2, axis2=-1)), axis=-1)  # [K]
+    eye = jnp.broadcast_to(jnp.eye(d, dtype=points.dtype), chol.shape)
+    chol_inv = linalg.solve_lower(chol, eye)  # [K, D, D], L_k^-1
     diff = points[None, :, :] - gmm.mu[:, None, :]  # [K, P, D]
-    z = jax.vmap(lambda l, r: solve_triangular(l, r.T, lower=True))(chol, diff)  # [K, D, P]
-    maha = jnp.sum(z * z, axis=1)  # [K, P]
+    z = jnp.einsum("kpd,ked->kpe", diff, chol_inv)  # L_k^-1 (x_p - mu_k)
+    maha = jnp.sum(z * z, axis=-1)  # [K, P]
     logobs = -0.5 * (d * jnp.log(2.0 * jnp.pi) + logdet[:, None] + maha) + gmm.logmass[:, None]
     return logobs.T
 
@@ -134,7 +136,7 @@ def init_from_assignment(points: Array, assignment: Array, num_clusters: int,
     mu = (onehot.T @ points) / jnp.where(empty, 1.0, counts)[:, None]
     mu = jnp.where(empty[:, None], global_mean[None, :], mu)
     diff = points[None, :, :] - mu[:, None, :]  # [K, P, D]
-    scatter = jnp.einsum("nk,knd,kne->kde", onehot, diff, diff)
+    scatter = jnp.einsum("knd,kne->kde", onehot.T[:, :, None] * diff, diff)
     sigma = jnp.where(empty[:, None, None], global_cov[None], scatter / k)
     sigma = _regularize(sigma, INIT_RIDGE)
     logmass = jnp.full((k,), -jnp.log(float(k)), points.dtype)
@@ -174,7 +176,7 @@ def em_step(gmm: GMM, points: Array, weights: Optional[Array] = None) -> tuple[G
     wn = jnp.where(small[None, :], (w / total)[:, None], wn)  # [P, K], columns sum to 1
     mu = wn.T @ points  # [K, D]
     diff = points[None, :, :] - mu[:, None, :]  # [K, P, D]
-    sigma = jnp.einsum("nk,knd,kne->kde", wn, diff, diff)
+    sigma = jnp.einsum("knd,kne->kde", wn.T[:, :, None] * diff, diff)
     sigma = _regularize(sigma, EM_RIDGE)
     logmass = jnp.log(jnp.maximum(mass, tiny))
     return GMM(mu, sigma, logmass), ll

@@ -18,6 +18,8 @@ non-positive-definite Q_uu (or a non-finite KL) counts as "eta too small": the l
 to eta (and if eta already sits at the upper end, the upper end is pushed up by 10x, up to
 max(max_eta, 1e16), as the original's del0 retries grow eta beyond max_eta). The returned controller is
 the last positive-definite iterate; if there was none, the reference itself (the eta -> infinity limit).
+
+Factorisations use the loop-based ``s3g_jax.linalg`` (batched LAPACK calls can deadlock on small CPU hosts).
 """
 
 from __future__ import annotations
@@ -27,8 +29,8 @@ from typing import Optional
 import chex
 import jax
 import jax.numpy as jnp
-from jax.scipy.linalg import cho_solve
 
+from s3g_jax import linalg
 from s3g_jax.types import LinearDynamics, LinearGaussianPolicy, QuadraticCost, symmetrize
 
 Array = jax.Array
@@ -66,10 +68,10 @@ def _check_policy(policy: LinearGaussianPolicy, t_len=None, dx=None, du=None):
 
 def _precision(cov: Array) -> tuple[Array, Array]:
     """(inverse, log-determinant) of SPD matrices [..., d, d]."""
-    chol = jnp.linalg.cholesky(cov)
+    chol = linalg.cholesky(cov)
     eye = jnp.broadcast_to(jnp.eye(cov.shape[-1], dtype=cov.dtype), cov.shape)
-    inv = symmetrize(cho_solve((chol, True), eye))
-    logdet = 2.0 * jnp.sum(jnp.log(jnp.diagonal(chol, axis1=-2, axis2=-1)), axis=-1)
+    inv = symmetrize(linalg.cho_solve(chol, eye))
+    logdet = linalg.logdet_from_cholesky(chol)
     return inv, logdet
 
 
@@ -129,9 +131,9 @@ def _riccati(dynamics: LinearDynamics, mcost: QuadraticCost) -> tuple[LinearGaus
         quu = qmat[dx:, dx:]
         qux = qmat[dx:, :dx]
         qxu = qmat[:dx, dx:]
-        chol = jnp.linalg.cholesky(quu)
+        chol = linalg.cholesky(quu)
         # one solve for [Q_ux | q_u | I]: gains, bias and covariance
-        sol = cho_solve((chol, True), jnp.concatenate([qux, qvec[dx:, None], eye_u], axis=1))
+        sol = linalg.cho_solve(chol, jnp.concatenate([qux, qvec[dx:, None], eye_u], axis=1))
         gain = -sol[:, :dx]
         bias = -sol[:, dx]
         cov = symmetrize(sol[:, dx + 1:])
@@ -202,8 +204,7 @@ def _kl_steps(mean, cov, policy, reference, ref_stats) -> Array:
     mu_x = mean[:, :dx]
     sig_x = cov[:, :dx, :dx]
     prec_ref, logdet_ref = ref_stats
-    chol_new = jnp.linalg.cholesky(policy.cov)
-    logdet_new = 2.0 * jnp.sum(jnp.log(jnp.diagonal(chol_new, axis1=-2, axis2=-1)), axis=-1)
+    logdet_new = linalg.logdet_from_cholesky(linalg.cholesky(policy.cov))
     dgain = policy.K - reference.K
     dmean = jnp.einsum("tux,tx->tu", dgain, mu_x) + policy.k - reference.k
     trace_term = jnp.einsum("tuv,tvu->t", prec_ref, policy.cov)

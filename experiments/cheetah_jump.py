@@ -1,0 +1,28 @@
+"""Half-cheetah jump, wall height (paper 5.1; ref 2.4). LG controllers (trajectory-only mode),
+as the original ran this task; S3G, regression and oracle start from the RL controller."""
+
+from s3g_jax.algo.mdgps import MDGPSConfig
+from s3g_jax.algo.s3g import IOCConfig
+
+from experiments.base import ExperimentConfig, RegressionConfig
+
+# ref 2.4, cheetah_hop: 30 iterations x 20 = 600 (Table 2; the demos came from iteration 30)
+RL = MDGPSConfig(
+    mode="traj_opt", iterations=30, num_samples=20, kl_step=1.0, min_step_mult=0.1, max_step_mult=10.0,
+    entropy_weight=1.0, init="lqr", init_gains=0.0, init_var=1e-2,
+    dyn_max_clusters=20, dyn_min_samples_per_cluster=40, dyn_max_samples=20, dyn_em_iters=20)
+
+# ref 2.4, cheetah_hop_ioc at the paper-era commit: 70 x 20 = 1400 (Table 2)
+S3G = MDGPSConfig(**{**RL.__dict__, "iterations": 70, "kl_step": 0.1, "min_step_mult": 1.0})
+
+CONFIG = ExperimentConfig(
+    task="cheetah_jump",
+    rl=RL,
+    s3g=S3G,
+    regression=S3G,  # ref 2.4: everything else as S3G
+    oracle=RL,  # the RL config on the 0.5 wall: 600 (Table 2)
+    ioc=IOCConfig(iterations=2000, demo_batch_size=10, sample_batch_size=10, wu=1e-4),  # ref 2.4
+    regression_fit=RegressionConfig(iterations=10000, batch_size=20),  # ref 2.4
+    num_demos=20,  # ref 2.4
+    init_from_rl=True,  # paper 5.1
+)

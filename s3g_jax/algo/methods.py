@@ -1,0 +1,232 @@
+"""The four methods of the paper's Table 1 behind one interface.
+
+    result = methods.run("reacher_mass", "s3g", config, seed=0)
+    result.policy       # the trained policy (NetworkPolicy or LG controllers)
+
+- ``rl``: MDGPS with the true reward in the labeled MDPs (the RL policy, pi_RL);
+- ``regression``: a reward network regressed onto the true per-step cost of labeled
+  samples, frozen, then MDGPS with it in the unlabeled MDPs;
+- ``s3g``: Algorithm 1: max-ent IRL with the RL policy's labeled samples as demos,
+  interleaved with MDGPS in the unlabeled MDPs;
+- ``oracle``: MDGPS with the true reward in the unlabeled MDPs.
+
+The information barrier: ``regression`` and ``s3g`` are built from objects that hold no
+function evaluating the true reward in an unlabeled MDP. Their only labeled inputs are
+the RL run and rollouts in the labeled MDPs (``labeled()``), drawn here.
+
+``build`` returns a ``Trainer`` (init / one compiled iteration / final policy) that the
+outer loop in ``s3g_jax.train`` drives with checkpoints and logging; ``run`` is the
+plain loop for use from code.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Callable, List, Optional
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from s3g_jax import envs, rollout
+from s3g_jax.algo import mdgps
+from s3g_jax.algo import s3g as s3g_lib
+from s3g_jax.policy import networks
+from s3g_jax.reward import cost_net, regression
+
+METHODS = ("rl", "regression", "s3g", "oracle")
+
+
+class TrainingDiverged(RuntimeError):
+    """A training step produced a non-finite quantity."""
+
+
+@dataclasses.dataclass
+class Trainer:
+    """One method on one task: ``init(key) -> state``, ``step(state) -> (state, metrics)``."""
+
+    method: str
+    task: Any
+    config: Any
+    seed: int
+    algo: Any  # mdgps.MDGPS or s3g_lib.S3G
+    iterations: int
+    init_fn: Callable
+    rl: Optional["RunResult"] = None
+
+    def init(self):
+        return self.init_fn(jax.random.PRNGKey(self.seed))
+
+    def step(self, state):
+        return self.algo.iteration(state)
+
+    def final_policy(self, state):
+        return self.algo.final_policy(state)
+
+    def policy_state(self, state) -> mdgps.MDGPSState:
+        return state.policy if isinstance(state, s3g_lib.S3GState) else state
+
+
+@dataclasses.dataclass
+class RunResult:
+    method: str
+    task: Any
+    seed: int
+    trainer: Trainer
+    state: Any
+    history: List[dict]
+
+    @property
+    def policy(self):
+        return self.trainer.final_policy(self.state)
+
+
+def _check_method(method: str) -> None:
+    if method not in METHODS:
+        raise ValueError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
+
+
+def _part(config, method: str, seed: int) -> mdgps.MDGPSConfig:
+    return dataclasses.replace(config.part(method), policy_seed=seed)
+
+
+def _vision_context(task, rl_result: "RunResult"):
+    """Per-condition context of the vision task's learned reward: the RL policy's frozen
+    conv features of each MDP's t = 0 image."""
+    if task.image_shape is None:
+        return None
+    algo_rl = rl_result.trainer.algo
+    feats = networks.make_features_fn(algo_rl.module)
+    params = rl_result.trainer.policy_state(rl_result.state).policy
+
+    def context_fn(traj):
+        return jax.vmap(lambda img: feats(params, img))(traj.obs["image"][:, 0])
+
+    return context_fn
+
+
+def _init_from_rl(task, cfg: mdgps.MDGPSConfig, rl_result: "RunResult"):
+    """Start a run from the RL policy (paper 5.1 for the cheetah): its LG controller, or its network."""
+    rl_state = rl_result.trainer.policy_state(rl_result.state)
+
+    def init(state: mdgps.MDGPSState) -> mdgps.MDGPSState:
+        if cfg.mode == "traj_opt":
+            traj = jax.tree.map(lambda a, b: jnp.broadcast_to(b[:1], a.shape), state.traj, rl_state.traj)
+            return state._replace(traj=traj)
+        return state._replace(policy=rl_state.policy, policy_var=rl_state.policy_var)
+
+    return init
+
+
+def build(task_name: str, method: str, config=None, seed: int = 0, rl_result: Optional["RunResult"] = None,
+          progress: Optional[Callable[[int, dict], None]] = None) -> Trainer:
+    """A ``Trainer`` for ``method`` on ``task_name``.
+
+    ``config``: an ``experiments.ExperimentConfig`` (default: the task's). ``regression`` and
+    ``s3g`` need the RL policy: pass ``rl_result``, or it is trained first (same seed),
+    reporting through ``progress``.
+    """
+    _check_method(method)
+    task = envs.make(task_name)
+    if config is None:
+        import experiments
+
+        config = experiments.get(task_name)
+    config.validate()
+    cfg = _part(config, method, seed)
+    if method in ("rl", "oracle"):
+        params = task.labeled() if method == "rl" else task.unlabeled()
+        # The oracle alone may measure the true reward in the unlabeled MDPs.
+        algo = mdgps.MDGPS(task, params, cfg, labeled=True)
+        init_fn = algo.init
+        if method == "oracle" and config.init_from_rl:
+            rl_result = rl_result or run(task_name, "rl", config, seed, progress=progress)
+            post = _init_from_rl(task, cfg, rl_result)
+            init_fn = lambda key: post(algo.init(key))
+        return Trainer(method, task, config, seed, algo, cfg.iterations, init_fn, rl_result)
+
+    rl_result = rl_result or run(task_name, "rl", config, seed, progress=progress)
+    algo_rl = rl_result.trainer.algo
+    rl_state = rl_result.trainer.policy_state(rl_result.state)
+    context_fn = _vision_context(task, rl_result)
+    key = jax.random.PRNGKey(seed + 1000)
+    k_demo, k_reg = jax.random.split(key)
+    demos, demo_traj = s3g_lib.make_demos(task, algo_rl, rl_state, k_demo, config.num_demos, context_fn)
+    if int(np.asarray(demos.valid).sum()) == 0:
+        raise RuntimeError(f"{task_name}: none of the RL policy's {demos.valid.shape[0]} rollouts in the labeled "
+                           f"MDPs succeeded, so there are no demonstrations for {method}; train the RL policy longer")
+
+    policy_init = _init_from_rl(task, cfg, rl_result) if config.init_from_rl else None
+    if task.image_shape is not None and cfg.mode == "mdgps":
+        # Vision: the policy starts from the RL network with its conv features frozen (paper 5.2's
+        # "features frozen" variant, what the original ran).
+        cfg = dataclasses.replace(cfg, freeze_conv=True, refit_obs_norm=False)
+        policy_init = _init_from_rl(task, cfg, rl_result)
+
+    cost_params_init, ioc_cfg = None, config.ioc
+    if method == "regression":
+        cost_params_init = fit_regression_cost(task, config, algo_rl, rl_state, demo_traj, context_fn, k_reg)
+        ioc_cfg = None
+    algo = s3g_lib.S3G(task, cfg, ioc_cfg, demos, context_fn=context_fn, policy_init=policy_init,
+                       cost_module=_cost_module(task, config), cost_params_init=cost_params_init)
+    return Trainer(method, task, config, seed, algo, cfg.iterations, algo.init, rl_result)
+
+
+def _cost_module(task, config):
+    return cost_net.CostNet(wu=(config.ioc.wu,) * task.dU, hidden=tuple(config.ioc.hidden),
+                            feature_dim=config.ioc.feature_dim)
+
+
+def fit_regression_cost(task, config, algo_rl, rl_state, demo_traj, context_fn, key):
+    """Reward regression (reference 4.12): the cost network regressed onto the true per-step
+    cost of labeled samples (the RL policy's rollouts and exploratory rollouts of the initial
+    controllers, all in the labeled MDPs), then frozen."""
+    rc = config.regression_fit
+    k_init, k_fit, k_net = jax.random.split(key, 3)
+    init_traj = rollout.sample(task, algo_rl.params, algo_rl.initial_controllers(algo_rl.initial_state_vectors()),
+                               k_init, config.num_demos, labeled=True, smooth_noise=algo_rl.config.smooth_noise)
+    xs = jnp.concatenate([demo_traj.x, init_traj.x], axis=1)
+    us = jnp.concatenate([demo_traj.u, init_traj.u], axis=1)
+    labels = jnp.concatenate([demo_traj.cost, init_traj.cost], axis=1) * rc.label_scale
+    context = jnp.zeros((algo_rl.M, 0)) if context_fn is None else context_fn(demo_traj)
+    obs = s3g_lib.trajectory_reward_obs(task, xs, context)
+    flat = lambda a: a.reshape((-1,) + a.shape[2:])
+    module = _cost_module(task, config)
+    fns = cost_net.make_cost_fns(module)
+    params = cost_net.init_cost(module, jax.random.PRNGKey(config.ioc.seed), obs[0, 0, 0], us[0, 0, 0])
+    opt = optax.adam(rc.learning_rate)
+    fit = jax.jit(lambda p, o, k: regression.fit_regression(p, o, opt, fns, flat(obs), flat(us), flat(labels), k,
+                                                            rc.iterations, rc.batch_size))
+    params, _, _ = fit(params, opt.init(params), k_fit)
+    return params
+
+
+def check_finite(i: int, metrics: dict) -> None:
+    """Raise ``TrainingDiverged`` naming the first non-finite quantity of an iteration's metrics."""
+    host = jax.device_get(metrics)
+    if bool(np.all(host.get("finite", True))):
+        bad = [k for k, v in host.items() if np.issubdtype(np.asarray(v).dtype, np.floating)
+               and not np.all(np.isfinite(v))]
+        if not bad:
+            return
+    else:
+        bad = [k for k, v in host.items() if np.issubdtype(np.asarray(v).dtype, np.floating)
+               and not np.all(np.isfinite(v))] or ["policy or controller parameters"]
+    raise TrainingDiverged(f"iteration {i}: non-finite {', '.join(bad)}")
+
+
+def run(task_name: str, method: str, config=None, seed: int = 0, rl_result: Optional[RunResult] = None,
+        progress: Optional[Callable[[int, dict], None]] = None) -> RunResult:
+    """Train ``method`` on ``task_name`` for its configured number of iterations."""
+    trainer = build(task_name, method, config, seed, rl_result, progress)
+    state = trainer.init()
+    history = []
+    for i in range(trainer.iterations):
+        state, metrics = trainer.step(state)
+        check_finite(i, metrics)
+        host = jax.device_get(metrics)
+        history.append(host)
+        if progress is not None:
+            progress(i, {"method": method, **host})
+    return RunResult(method, trainer.task, seed, trainer, state, history)

@@ -1,0 +1,56 @@
+"""Success rates over a task's MDPs: the evaluation of every method (paper 5.2).
+
+The evaluator, like the oracle, may look at any MDP: it runs the policy with its own
+exploration noise (as the original's evaluation did) and applies the task's success
+test to the states. It never feeds anything back into training.
+"""
+
+from __future__ import annotations
+
+from typing import Union
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from s3g_jax import rollout
+from s3g_jax.envs.base import Task
+from s3g_jax.types import LinearGaussianPolicy, NetworkPolicy
+
+
+def broadcast_controllers(policy: LinearGaussianPolicy, M: int) -> LinearGaussianPolicy:
+    """LG controllers trained on fewer conditions, used in M MDPs.
+
+    A single controller (trajectory-only mode: one condition) is applied in every MDP;
+    with several, MDP i uses controller i mod K (no closer match is known without the
+    parameters, which the policy does not observe).
+    """
+    K = policy.K.shape[0]
+    if K == M:
+        return policy
+    idx = jnp.arange(M) % K
+    return jax.tree.map(lambda a: a[idx], policy)
+
+
+def success_rate(task: Task, params, policy: Union[LinearGaussianPolicy, NetworkPolicy], key: jax.Array,
+                 num_rollouts: int, backend: str = "mjx", smooth_noise: bool = True) -> jax.Array:
+    """Fraction of ``num_rollouts`` noisy rollouts that succeed in each MDP of ``params``: [M]."""
+    M = int(jax.tree_util.tree_leaves(params)[0].shape[0])
+    if isinstance(policy, LinearGaussianPolicy):
+        policy = broadcast_controllers(policy, M)
+    traj = rollout.sample(task, params, policy, key, num_rollouts, labeled=False, smooth_noise=smooth_noise,
+                          backend=backend)
+    ok = jax.vmap(jax.vmap(task.success))(traj.x)
+    return jnp.mean(ok.astype(jnp.float32), axis=1)
+
+
+def evaluate(task: Task, policy, key: jax.Array, num_rollouts: int, backend: str = "mjx",
+             smooth_noise: bool = True) -> dict:
+    """Success over the labeled, unlabeled and test-sweep MDPs (host numpy arrays)."""
+    run = jax.jit(lambda p, pol, k: success_rate(task, p, pol, k, num_rollouts, backend, smooth_noise))
+    out = {}
+    for i, (name, params) in enumerate(
+            (("labeled", task.labeled()), ("unlabeled", task.unlabeled()), ("test", task.test_sweep()))):
+        out[name] = np.asarray(run(params, policy, jax.random.fold_in(key, i)))
+    out["test_values"] = np.asarray(task.plot_value(task.test_sweep()))
+    return out
