@@ -2,7 +2,7 @@
 
     python -m benchmarks.env_throughput [--tasks reacher_mass ...|all] [--sizes 1 64 1024 4096]
         [--steps 20] [--budget 0] [--chunk 256 ...] [--threads 1 2] [--repeats 3]
-        [--out benchmarks/results/env_throughput_cpu.json]
+        [--out benchmarks/results/env_throughput_cpu.json] [--no-readme]
 
 For each task and number of MDPs N (one MDP per simulation, the parameters of the
 task's test sweep cycled to N), K control steps are timed for:
@@ -34,21 +34,16 @@ does the most iterations any MDP of the batch needs. --budget B > 0 caps N K at 
 from __future__ import annotations
 
 import argparse
-import datetime
-import json
 import os
-import platform
-import statistics
-import sys
 import time
-from importlib import metadata
-from typing import Callable, Dict, List
+from typing import Dict, List
 
 import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
 
+from benchmarks.common import finish_info, machine_info, machine_line, timed, update_readme, write_json
 from s3g_jax.envs.native import native_reset, native_step
 
 DEFAULT_OUT = os.path.join("benchmarks", "results", "env_throughput_cpu.json")
@@ -81,62 +76,6 @@ def cycled_params(task, n: int) -> Dict[str, jax.Array]:
     m = int(jax.tree_util.tree_leaves(sweep)[0].shape[0])
     idx = np.arange(n) % m
     return {k: jnp.asarray(np.asarray(v)[idx]) for k, v in sweep.items()}
-
-
-# ---------------------------------------------------------------------- machine
-def machine_info() -> Dict:
-    cpu = "unknown"
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    cpu = line.split(":", 1)[1].strip()
-                    break
-    except OSError:
-        cpu = platform.processor() or "unknown"
-    try:
-        usable = len(os.sched_getaffinity(0))
-    except AttributeError:
-        usable = os.cpu_count()
-
-    def version(pkg):
-        try:
-            return metadata.version(pkg)
-        except metadata.PackageNotFoundError:
-            return None
-
-    return {
-        "cpu_model": cpu,
-        "cpu_count": os.cpu_count(),
-        "usable_cores": usable,
-        "platform": platform.platform(),
-        "python": sys.version.split()[0],
-        "jax": jax.__version__,
-        "jaxlib": version("jaxlib"),
-        "mujoco": mujoco.__version__,
-        "mujoco_mjx": version("mujoco-mjx"),
-        "numpy": np.__version__,
-        "devices": [str(d) for d in jax.devices()],
-        "default_backend": jax.default_backend(),
-        "date": datetime.datetime.now().isoformat(timespec="seconds"),
-        "loadavg_at_start": list(os.getloadavg()) if hasattr(os, "getloadavg") else None,
-    }
-
-
-# ---------------------------------------------------------------------- timing
-def timed(fn: Callable[[], object], repeats: int, min_total_s: float = 1.0) -> Dict:
-    """First call (compile + run) and the median of at least ``repeats`` further calls
-    (more, up to 20, until they add up to ``min_total_s``)."""
-    t0 = time.perf_counter()
-    jax.block_until_ready(fn())
-    first = time.perf_counter() - t0
-    runs = []
-    while len(runs) < repeats or (sum(runs) < min_total_s and len(runs) < 20):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn())
-        runs.append(time.perf_counter() - t0)
-    med = statistics.median(runs)
-    return {"first_s": first, "compile_s": max(first - med, 0.0), "run_s": med, "runs_s": runs}
 
 
 def controller(task, key):
@@ -289,6 +228,7 @@ def main(argv=None):
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--skip", nargs="*", default=[], choices=["mjx", "native", "rollout"])
     ap.add_argument("--out", default=DEFAULT_OUT)
+    ap.add_argument("--no-readme", action="store_true", help="do not update benchmarks/README.md")
     args = ap.parse_args(argv)
 
     names = task_names() if args.tasks == ["all"] else args.tasks
@@ -303,13 +243,12 @@ def main(argv=None):
         results += bench_task(task, args.sizes, args.steps, args.budget, [c for c in args.chunk if c > 0],
                               args.threads, args.repeats, set(args.skip), lambda s: print(s, flush=True))
     total = time.perf_counter() - t_all
-    if hasattr(os, "getloadavg"):
-        info["loadavg_at_end"] = list(os.getloadavg())
+    finish_info(info)
     table = markdown(results)
     print(table)
     doc = {
         "machine": info,
-        "settings": {k: v for k, v in vars(args).items() if k != "out"},
+        "settings": {k: v for k, v in vars(args).items() if k not in ("out", "no_readme")},
         "units": {
             "control_steps_per_s": "MDP control steps per second (N K / run_s)",
             "sim_steps_per_s": "simulator steps per second (N K substeps / run_s)",
@@ -324,10 +263,15 @@ def main(argv=None):
         "results": results,
         "markdown": table,
     }
-    os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
-    with open(args.out, "w") as f:
-        json.dump(doc, f, indent=1)
+    write_json(args.out, doc)
+    if not args.no_readme:
+        update_readme("env_throughput", readme_section(doc), title="Environment throughput")
     print(f"\nwrote {args.out} ({total:.0f} s)")
+
+
+def readme_section(doc: Dict) -> str:
+    """The README text of a result document (its tables and the machine line)."""
+    return doc["markdown"].strip() + "\n\n" + machine_line(doc["machine"])
 
 
 if __name__ == "__main__":

@@ -1,0 +1,182 @@
+"""The paper's Table 1 and Figure 3: every method on every task, several training seeds.
+
+    python -m experiments.table1 [--tasks obstacle reacher_mass] [--seeds 3] [--quick]
+    s3g table ...
+
+For each task and seed the RL policy is trained once and shared by regression and S3G
+(and by the oracle where it starts from the RL policy). Every final policy is evaluated
+over the task's test sweep (a superset of the labeled and unlabeled MDPs, paper 5.2).
+Writes docs/results/table1.md (our numbers beside the paper's), table1.json and
+figure3_<task>.png (success against the varying parameter; mean and spread over seeds).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import time
+
+import jax
+import numpy as np
+
+import experiments
+from s3g_jax import evaluate as evaluate_lib
+from s3g_jax import train
+
+METHODS = ("rl", "regression", "s3g", "oracle")
+NAMES = {"rl": "RL policy", "regression": "reward regression", "s3g": "S3G", "oracle": "oracle"}
+# Paper Table 1 (success rates, %): RL / regression / S3G / oracle.
+PAPER = {
+    "obstacle": (65, 29, 79, 36),
+    "reacher_mass": (75, 60, 98, 80),
+    "reacher_vision": (69, 85, 92, 100),
+    "cheetah_jump": (56, 73, 79, 86),
+}
+LABELS = {"obstacle": "2-D obstacle navigation", "reacher_mass": "2-link reacher (mass)",
+          "reacher_vision": "2-link reacher with vision (target)", "cheetah_jump": "half-cheetah jump (wall height)"}
+
+
+def quick_config(config):
+    """Tiny budgets for a smoke run of the whole pipeline (not the paper's numbers)."""
+    small = lambda c: dataclasses.replace(c, iterations=2, num_samples=min(c.num_samples, 3),
+                                          policy_iterations=min(c.policy_iterations, 20),
+                                          dyn_max_samples=max(3, min(c.num_samples, 3)))
+    return dataclasses.replace(config, rl=small(config.rl), s3g=small(config.s3g), oracle=small(config.oracle),
+                               regression=small(config.regression),
+                               ioc=dataclasses.replace(config.ioc, iterations=20),
+                               regression_fit=dataclasses.replace(config.regression_fit, iterations=20),
+                               num_demos=3, eval_rollouts=2)
+
+
+def run_task(task_name, seeds, methods, runs_dir, quick=False, progress=True):
+    config = experiments.get(task_name)
+    if quick:
+        config = quick_config(config)
+    results = {m: [] for m in methods}
+    times = {m: 0.0 for m in methods}
+    for seed in seeds:
+        base = os.path.join(runs_dir, task_name, f"seed{seed}")
+        t0 = time.perf_counter()
+        rl = train.train(task_name, "rl", config, seed, os.path.join(base, "rl"), resume=True, progress=progress)
+        times.setdefault("rl", 0.0)
+        times["rl"] = times.get("rl", 0.0) + time.perf_counter() - t0
+        for m in methods:
+            t0 = time.perf_counter()
+            if m == "rl":
+                res = rl
+            else:
+                res = train.train(task_name, m, config, seed, os.path.join(base, m), resume=True,
+                                  progress=progress, rl_result=rl)
+            if m != "rl":
+                times[m] += time.perf_counter() - t0
+            with open(os.path.join(base, m if m != "rl" else "rl", "eval.json")) as f:
+                results[m].append(json.load(f))
+    return config, results, times
+
+
+def write_outputs(all_results, out_dir, seeds, wall):
+    os.makedirs(out_dir, exist_ok=True)
+    rows = ["| task | " + " | ".join(f"{NAMES[m]} (ours) | paper" for m in METHODS) + " |",
+            "|---|" + "---|---|" * len(METHODS)]
+    summary = {}
+    for task_name, (config, results, _) in all_results.items():
+        cells, summary[task_name] = [], {}
+        for i, m in enumerate(METHODS):
+            if m not in results or not results[m]:
+                cells += ["-", f"{PAPER[task_name][i]}%"]
+                continue
+            per_seed = [100 * float(np.mean(r["test"])) for r in results[m]]
+            summary[task_name][m] = {"mean": float(np.mean(per_seed)), "std": float(np.std(per_seed)),
+                                     "per_seed": per_seed}
+            cells += [f"{np.mean(per_seed):.0f} ± {np.std(per_seed):.0f}%", f"{PAPER[task_name][i]}%"]
+        rows.append(f"| {task_name} | " + " | ".join(cells) + " |")
+        plot_figure3(task_name, config, results, os.path.join(out_dir, f"figure3_{task_name}.png"))
+    text = [
+        "# Table 1: success over each task's test sweep",
+        "",
+        f"Mean ± standard deviation over {len(seeds)} training seeds ({', '.join(map(str, seeds))}); each policy "
+        "evaluated with noisy rollouts in every MDP of the test sweep (a superset of the labeled and unlabeled "
+        "MDPs, paper 5.2); sample budgets as the paper's Table 2. The paper's numbers are beside ours.",
+        "",
+        *rows,
+        "",
+        f"Wall time of the whole run: {wall / 60:.1f} min on {_machine()}.",
+    ]
+    with open(os.path.join(out_dir, "table1.md"), "w") as f:
+        f.write("\n".join(text) + "\n")
+    with open(os.path.join(out_dir, "table1.json"), "w") as f:
+        json.dump({"seeds": list(seeds), "summary": summary, "wall_seconds": wall, "machine": _machine()}, f,
+                  indent=1)
+    print("\n".join(text))
+
+
+def _machine() -> str:
+    cpu = "unknown CPU"
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    cpu = line.split(":", 1)[1].strip()
+                    break
+    except OSError:
+        pass
+    dev = jax.devices()[0]
+    where = f"{os.cpu_count()} cores of {cpu}"
+    if dev.platform != "cpu":
+        where += f" with one {dev.device_kind}"
+    return where
+
+
+def plot_figure3(task_name, config, results, path):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5.5, 3.6))
+    for m in METHODS:
+        if m not in results or not results[m]:
+            continue
+        x = np.asarray(results[m][0]["test_values"])
+        order = np.argsort(x)
+        s = np.asarray([r["test"] for r in results[m]]) * 100
+        mean, lo, hi = s.mean(0), s.min(0), s.max(0)
+        ax.plot(x[order], mean[order], "o-", label=NAMES[m], ms=3)
+        ax.fill_between(x[order], lo[order], hi[order], alpha=0.2)
+    xlabel = {"obstacle": "obstacle height", "reacher_mass": "log10(density) - 4",
+              "reacher_vision": "target bearing (rad)", "cheetah_jump": "wall height"}.get(task_name, task_name)
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel("success (%)")
+    ax.set_ylim(-5, 105)
+    ax.set_title(LABELS.get(task_name, task_name))
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def main(tasks=None, seeds=3, out_dir="docs/results", methods=None, quick=False, runs_dir=None):
+    tasks = tasks or list(experiments.TASKS)
+    methods = tuple(methods or METHODS)
+    seeds = list(range(seeds)) if isinstance(seeds, int) else list(seeds)
+    runs_dir = runs_dir or os.path.join("runs", "table1_quick" if quick else "table1")
+    t0 = time.perf_counter()
+    all_results = {t: run_task(t, seeds, methods, runs_dir, quick) for t in tasks}
+    write_outputs(all_results, out_dir, seeds, time.perf_counter() - t0)
+
+
+if __name__ == "__main__":
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--tasks", nargs="*")
+    p.add_argument("--methods", nargs="*", choices=METHODS)
+    p.add_argument("--seeds", type=int, default=3)
+    p.add_argument("--out", default="docs/results")
+    p.add_argument("--runs", default=None, help="run directories (default runs/table1)")
+    p.add_argument("--quick", action="store_true")
+    a = p.parse_args()
+    from s3g_jax import cache
+
+    cache.enable()
+    main(a.tasks, a.seeds, a.out, a.methods, a.quick, a.runs)
