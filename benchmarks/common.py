@@ -199,6 +199,34 @@ class Budget:
         return self.left() <= 0
 
 
+# ---------------------------------------------------------------------- MDPs
+def mdp_params(task, m: int, split: str = "unlabeled") -> Dict[str, Any]:
+    """m MDPs spread over a split's parameter range.
+
+    A scalar parameter is interpolated over [min, max] of the split: in log space when it is
+    positive and spans more than a factor 100 (the reacher's densities), linearly otherwise;
+    vector parameters (the vision targets) are tiled. m = 1 gives the split's first value.
+    """
+    import jax.numpy as jnp
+
+    base = {"labeled": task.labeled, "unlabeled": task.unlabeled, "test": task.test_sweep}[split]()
+    out = {}
+    for k, v in base.items():
+        a = np.asarray(v, np.float64)
+        if a.ndim == 1 and a.shape[0] > 1:
+            lo, hi = a.min(), a.max()
+            if m == 1:
+                vals = a[:1]
+            elif lo > 0 and hi / lo > 100:
+                vals = np.geomspace(lo, hi, m)
+            else:
+                vals = np.linspace(lo, hi, m)
+        else:
+            vals = a[np.arange(m) % a.shape[0]]
+        out[k] = jnp.asarray(vals, jnp.float32)
+    return out
+
+
 # ---------------------------------------------------------------------- output
 def _jsonable(o):
     if isinstance(o, dict):

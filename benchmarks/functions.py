@@ -43,15 +43,23 @@ iteration the original ran in NumPy); also "fused": the same four parts under on
 Timing: ``compile_s`` is the ahead-of-time lower + compile of the jitted function; ``run_s`` the
 median of at least --repeats calls of the compiled executable after an untimed warm-up (more until
 they add up to 1 s, at most 20). NumPy: median of at least --repeats calls (at most 30 s of calls)
-after an untimed first call. The defaults take about 8 minutes on a 2-core CPU.
+after an untimed first call, with single-threaded BLAS (OPENBLAS_NUM_THREADS=1 unless set). The defaults
+take about 8 minutes on a 2-core CPU.
 """
 
 from __future__ import annotations
 
+import os
+
+# The NumPy baseline runs single-threaded BLAS, as a sequential implementation of tiny matrices should:
+# multi-threaded OpenBLAS on a loaded 2-core machine made these calls 10 to 25 times slower (set before
+# NumPy is imported; an explicit OPENBLAS_NUM_THREADS in the environment wins).
+for _v in ("OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_v, "1")
+
 import argparse
 import copy
 import dataclasses
-import os
 import time
 from typing import Any, Dict, List, Optional
 
@@ -457,6 +465,7 @@ def main(argv=None):
         "benchmark": "functions",
         "machine": common.finish_info(info),
         "settings": {k: v for k, v in vars(args).items() if k not in ("out", "no_readme")},
+        "numpy_blas_threads": os.environ.get("OPENBLAS_NUM_THREADS"),
         "units": {"compile_s": "ahead-of-time lower + compile of the jitted function",
                   "run_s": "median of the timed calls of the compiled executable (NumPy: of the calls after the first)",
                   "numpy_over_jax": "NumPy run_s / JAX run_s"},

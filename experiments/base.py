@@ -43,7 +43,8 @@ class ExperimentConfig:
     oracle: MDGPS with the true cost in the unlabeled MDPs.
     num_demos: RL rollouts per labeled MDP for D_piRL (kept if successful).
     init_from_rl: S3G, regression and oracle start from the RL controller (paper 5.1, cheetah).
-    eval_rollouts: noisy rollouts per test MDP in the evaluation.
+    eval_rollouts: noisy rollouts per test MDP in the evaluation (with eval_noise).
+    eval_noise: evaluate with the policy's exploration noise instead of its mean.
     """
 
     task: str
@@ -56,6 +57,7 @@ class ExperimentConfig:
     num_demos: int = 10
     init_from_rl: bool = False
     eval_rollouts: int = 10
+    eval_noise: bool = False  # False: evaluate the policy's mean; True: noisy rollouts (the original)
     backend: Optional[str] = None  # overrides every part's physics backend when set
 
     def validate(self) -> "ExperimentConfig":

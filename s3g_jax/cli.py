@@ -1,24 +1,33 @@
 """The ``s3g`` command line.
 
-    s3g demo                                   RL policy then S3G on one task; prints RL vs S3G
+    s3g demo [TASK]                            RL policy then S3G on one task; prints RL vs S3G
     s3g run TASK --method s3g --seed 0 --out DIR [--resume] [--set s3g.kl_step=0.5]
     s3g eval DIR                               success over the test sweep, as a table
     s3g table [--tasks ...] [--seeds 3]        Table 1 and Figure 3
-    s3g render DIR [--mdp K]                   a video of policy rollouts
+    s3g render DIR [--mdp K] [--images]        a GIF/MP4 of policy rollouts (and the camera images)
     s3g envs                                   the task families, with a random-controller rollout
     s3g bench [NAME]                           the benchmarks in benchmarks/
+
+Every command takes ``--import MODULE_OR_FILE`` to load your own task families
+(``s3g_jax.registry.register_task``). Exit codes: 0 success, 2 bad arguments or settings
+(or a run directory that cannot be resumed), 3 training diverged, 130 interrupted.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
+import io
 import json
+import math
 import os
 import sys
+import types
 import typing
 
 METHOD_CHOICES = ("rl", "regression", "s3g", "oracle")
+EXIT_USAGE, EXIT_DIVERGED, EXIT_INTERRUPTED = 2, 3, 130
 
 
 class UsageError(ValueError):
@@ -27,116 +36,177 @@ class UsageError(ValueError):
 
 # ---------------------------------------------------------------------- config overrides
 def _field_type(dc, name):
-    hints = typing.get_type_hints(type(dc))
-    return hints[name]
+    return typing.get_type_hints(type(dc))[name]
+
+
+def _type_name(typ) -> str:
+    if typing.get_origin(typ) in (tuple, typing.Tuple):
+        args = typing.get_args(typ)
+        inner = _type_name(args[0]) if args else "value"
+        return f"comma-separated {inner}s, e.g. 40,40"
+    return getattr(typ, "__name__", str(typ))
 
 
 def _parse_value(text: str, typ, where: str):
     origin = typing.get_origin(typ)
-    if origin is typing.Union:
+    if origin is typing.Union or origin is getattr(types, "UnionType", None):
         args = [a for a in typing.get_args(typ) if a is not type(None)]
         if text.lower() == "none":
             return None
         typ = args[0]
         origin = typing.get_origin(typ)
-    try:
-        if typ is bool:
-            low = text.lower()
-            if low in ("true", "1", "yes"):
-                return True
-            if low in ("false", "0", "no"):
-                return False
-            raise ValueError
-        if typ is int:
+    if dataclasses.is_dataclass(typ):
+        raise UsageError(f"--set {where}: is a group of settings; set one of its fields, e.g. {where}.<field>=...")
+    bad = UsageError(f"--set {where}={text}: expected {_type_name(typ)}")
+    if typ is bool:
+        low = text.lower()
+        if low in ("true", "1", "yes", "on"):
+            return True
+        if low in ("false", "0", "no", "off"):
+            return False
+        raise UsageError(f"--set {where}={text}: expected true or false")
+    if typ is int:
+        try:
             return int(text)
-        if typ is float:
-            return float(text)
-        if typ is str:
-            return text
-        if origin in (tuple, typing.Tuple):
-            inner = typing.get_args(typ)[0]
-            return tuple(_parse_value(t, inner, where) for t in text.strip("()[] ").split(",") if t.strip())
-    except ValueError:
-        pass
-    else:
-        if dataclasses.is_dataclass(typ):
-            raise UsageError(f"--set {where}: is a group of settings; set one of its fields, e.g. {where}.<field>=...")
+        except ValueError:
+            raise bad from None
+    if typ is float:
+        try:
+            value = float(text)
+        except ValueError:
+            raise bad from None
+        if not math.isfinite(value):
+            raise UsageError(f"--set {where}={text}: expected a finite number")
+        return value
+    if typ is str:
         return text
-    tname = getattr(typ, "__name__", str(typ))
-    raise UsageError(f"--set {where}={text}: expected a value of type {tname}")
+    if origin in (tuple, typing.Tuple):
+        args = typing.get_args(typ)
+        inner = args[0] if args else str
+        items = [t.strip() for t in text.strip().strip("()[]").split(",") if t.strip()]
+        try:
+            return tuple(_parse_value(t, inner, where) for t in items)
+        except UsageError:
+            raise bad from None
+    raise UsageError(f"--set {where}: fields of type {_type_name(typ)} cannot be set from the command line")
 
 
 def apply_overrides(config, overrides):
-    """Apply ``key=value`` strings (dotted paths into the dataclass config), with type checks."""
+    """Apply ``key=value`` strings (dotted paths into the dataclass config), with type checks,
+    then validate the result. Raises ``UsageError`` with one message."""
     for item in overrides or ():
         if "=" not in item:
             raise UsageError(f"--set {item!r}: expected key=value, e.g. --set s3g.kl_step=0.5")
         path, text = item.split("=", 1)
-        keys = path.strip().split(".")
+        path = path.strip()
+        if not path:
+            raise UsageError(f"--set {item!r}: expected key=value, e.g. --set s3g.kl_step=0.5")
+        keys = path.split(".")
+        if keys == ["task"]:
+            raise UsageError("--set task=...: the task is the TASK argument, not a setting")
         config = _set(config, keys, text.strip(), path)
-    return config.validate() if hasattr(config, "validate") else config
+    return validate(config, overrides)
+
+
+def validate(config, overrides=()):
+    """``config.validate()``, its error naming the part of the config that is wrong."""
+    if not dataclasses.is_dataclass(config):
+        return config
+    for f in dataclasses.fields(config):
+        sub = getattr(config, f.name)
+        if dataclasses.is_dataclass(sub) and hasattr(sub, "validate"):
+            try:
+                sub.validate()
+            except ValueError as e:
+                raise UsageError(f"invalid setting in {f.name!r}: {e}") from None
+    try:
+        return config.validate() if hasattr(config, "validate") else config
+    except ValueError as e:
+        raise UsageError(f"invalid setting: {e}") from None
 
 
 def _set(dc, keys, text, where):
     names = [f.name for f in dataclasses.fields(dc)]
     if keys[0] not in names:
-        raise UsageError(f"--set {where}: unknown config field {keys[0]!r}; fields: {', '.join(names)}")
+        close = [n for n in names if n.startswith(keys[0][:3])] if keys[0] else []
+        hint = f" (did you mean {' or '.join(close[:3])}?)" if close else ""
+        raise UsageError(f"--set {where}: unknown config field {keys[0]!r}{hint}; fields here: {', '.join(names)}")
     if len(keys) == 1:
         value = _parse_value(text, _field_type(dc, keys[0]), where)
         return dataclasses.replace(dc, **{keys[0]: value})
     sub = getattr(dc, keys[0])
     if not dataclasses.is_dataclass(sub):
-        raise UsageError(f"--set {where}: {keys[0]!r} has no fields")
+        raise UsageError(f"--set {where}: {keys[0]!r} is a single value and has no fields")
     return dataclasses.replace(dc, **{keys[0]: _set(sub, keys[1:], text, where)})
 
 
-# ---------------------------------------------------------------------- commands
-def _config(task: str, overrides):
-    import experiments
+# ---------------------------------------------------------------------- helpers
+def _load_imports(args) -> None:
+    from s3g_jax import registry
 
-    from s3g_jax import envs
-
-    if task not in envs.names():
-        raise UsageError(f"unknown task {task!r}; known tasks: {', '.join(envs.names())}")
-    config = experiments.get(task) if task in experiments.TASKS else _registered_config(task)
     try:
-        return apply_overrides(config, overrides)
+        registry.load_from_env()
+        for spec in getattr(args, "imports", None) or ():
+            registry.load(spec)
     except ValueError as e:
         raise UsageError(str(e)) from None
 
 
-def _registered_config(task):
-    from s3g_jax import registry
+def _config(task: str, overrides):
+    from s3g_jax import envs, registry
 
-    return registry.config(task)
+    if task not in envs.names():
+        raise UsageError(f"unknown task {task!r}; known tasks: {', '.join(envs.names())} "
+                         f"(your own: --import MODULE_OR_FILE that calls s3g_jax.registry.register_task)")
+    try:
+        config = registry.config(task)
+    except ValueError as e:
+        raise UsageError(str(e)) from None
+    return apply_overrides(config, overrides)
 
 
+def _check_positive(name, value):
+    if value is not None and value < 1:
+        raise UsageError(f"{name} must be >= 1, got {value}")
+
+
+def format_eval(run_dir: str, ev: dict | None = None, note: str = "") -> str:
+    if ev is None:
+        with open(os.path.join(run_dir, "eval.json")) as f:
+            ev = json.load(f)
+    with open(os.path.join(run_dir, "config.json")) as f:
+        meta = json.load(f)
+    mean = lambda xs: 100 * sum(xs) / max(len(xs), 1)
+    lines = [f"{meta['task']} / {meta['method']} (seed {meta['seed']}): success over the test sweep{note}",
+             f"  {'MDP parameter':>14}  success"]
+    for v, s in zip(ev["test_values"], ev["test"]):
+        v = v if isinstance(v, (int, float)) else float("nan")
+        lines.append(f"  {v:>14.4g}  {100 * s:6.1f}%")
+    lines.append(f"  {'mean':>14}  {mean(ev['test']):6.1f}%   "
+                 f"(labeled {mean(ev['labeled']):.0f}%, unlabeled {mean(ev['unlabeled']):.0f}%)")
+    return "\n".join(lines)
+
+
+# ---------------------------------------------------------------------- commands
 def cmd_run(args):
     from s3g_jax import train
 
     config = _config(args.task, args.set)
+    if args.stop_after is not None and args.stop_after < 0:
+        raise UsageError(f"--stop-after must be >= 0, got {args.stop_after}")
+    if args.resume and args.overwrite:
+        raise UsageError("--resume and --overwrite exclude each other")
     out = args.out or os.path.join("runs", f"{args.task}_{args.method}_seed{args.seed}")
     result = train.train(args.task, args.method, config, args.seed, out, resume=args.resume,
-                         progress=not args.quiet, tensorboard=args.tensorboard, stop_after=args.stop_after)
-    if os.path.exists(os.path.join(out, "eval.json")):
+                         progress=not args.quiet, tensorboard=args.tensorboard, stop_after=args.stop_after,
+                         overwrite=args.overwrite)
+    done = getattr(result, "iterations_done", result.trainer.iterations)
+    if done < result.trainer.iterations:
+        print(f"stopped after {done} of {result.trainer.iterations} iterations; continue with --resume")
+    elif os.path.exists(os.path.join(out, "eval.json")):
         print(format_eval(out))
     print(f"run directory: {out}")
     return result
-
-
-def format_eval(run_dir: str) -> str:
-    with open(os.path.join(run_dir, "eval.json")) as f:
-        ev = json.load(f)
-    with open(os.path.join(run_dir, "config.json")) as f:
-        meta = json.load(f)
-    lines = [f"{meta['task']} / {meta['method']} (seed {meta['seed']}): success over the test sweep",
-             f"  {'MDP parameter':>14}  success"]
-    for v, s in zip(ev["test_values"], ev["test"]):
-        lines.append(f"  {v:>14.4g}  {100 * s:6.1f}%")
-    lines.append(f"  {'mean':>14}  {100 * sum(ev['test']) / len(ev['test']):6.1f}%   "
-                 f"(labeled {100 * sum(ev['labeled']) / len(ev['labeled']):.0f}%, "
-                 f"unlabeled {100 * sum(ev['unlabeled']) / len(ev['unlabeled']):.0f}%)")
-    return "\n".join(lines)
 
 
 def cmd_eval(args):
@@ -144,71 +214,58 @@ def cmd_eval(args):
 
     from s3g_jax import evaluate, train
 
-    path = os.path.join(args.dir, "config.json")
-    if not os.path.exists(path):
-        raise UsageError(f"{args.dir} is not a run directory (no config.json); pass the --out of an `s3g run`")
-    with open(path) as f:
-        meta = json.load(f)
-    result = _restore(args.dir, meta)
-    ev = evaluate.evaluate(result.task, result.policy, jax.random.PRNGKey(args.seed), args.rollouts)
-    with open(os.path.join(args.dir, "eval.json"), "w") as f:
-        json.dump({k: train._jsonable(v) for k, v in ev.items()}, f, indent=1)
-    print(format_eval(args.dir))
-
-
-def _restore(run_dir, meta):
-    """The trained state of a run directory (its latest checkpoint)."""
-    import experiments
-
-    from s3g_jax import train
-
-    config = _config_from_meta(meta)
-    return train.train(meta["task"], meta["method"], config, meta["seed"], run_dir, resume=True,
-                       progress=False, evaluate=False)
-
-
-def _config_from_meta(meta):
-    import experiments
-
-    from s3g_jax.algo.mdgps import MDGPSConfig
-    from s3g_jax.algo.s3g import IOCConfig
-
-    base = experiments.get(meta["task"]) if meta["task"] in experiments.TASKS else _registered_config(meta["task"])
-    cfg = meta["config"]
-
-    def build(dc, values):
-        kw = {}
-        for f in dataclasses.fields(dc):
-            v = values.get(f.name, getattr(dc, f.name))
-            cur = getattr(dc, f.name)
-            if dataclasses.is_dataclass(cur):
-                v = build(cur, v)
-            elif isinstance(cur, tuple):
-                v = tuple(v)
-            kw[f.name] = v
-        return dataclasses.replace(dc, **kw)
-
-    return build(base, cfg)
+    _check_positive("--rollouts", args.rollouts)
+    result = train.load_run(args.dir)
+    meta = train.read_run_meta(args.dir)
+    config = result.trainer.config
+    rollouts = args.rollouts or config.eval_rollouts
+    seed = 10_000 + meta["seed"] if args.seed is None else args.seed
+    part = config.part(meta["method"])
+    ev = evaluate.evaluate(result.task, result.policy, jax.random.PRNGKey(seed), rollouts,
+                           backend=part.backend, smooth_noise=part.smooth_noise, noise=config.eval_noise)
+    done, total = result.iterations_done, result.trainer.iterations
+    note = f" (checkpoint after {done} of {total} iterations)" if done < total else ""
+    if done == total and args.rollouts is None and args.seed is None:
+        train.write_eval(args.dir, ev)
+    print(format_eval(args.dir, {k: train._jsonable(v) for k, v in ev.items()}, note))
 
 
 def cmd_table(args):
-    from experiments import table1
-
+    try:
+        from experiments import table1
+    except ImportError as e:
+        raise UsageError(f"the Table 1 driver (experiments/table1.py) is not available: {e}") from None
+    _check_positive("--seeds", args.seeds)
     table1.main(tasks=args.tasks, seeds=args.seeds, out_dir=args.out, methods=args.methods, quick=args.quick)
 
 
 def cmd_render(args):
-    from s3g_jax import video
+    from s3g_jax import train, video
 
-    path = os.path.join(args.dir, "config.json")
-    if not os.path.exists(path):
-        raise UsageError(f"{args.dir} is not a run directory (no config.json)")
-    with open(path) as f:
-        meta = json.load(f)
-    result = _restore(args.dir, meta)
-    out = args.output or os.path.join(args.dir, f"rollout_mdp{args.mdp}.gif")
-    video.render_rollouts(result.task, result.policy, out, split=args.split, mdp=args.mdp, seed=args.seed)
-    print(f"wrote {out}")
+    _check_positive("--rollouts", args.rollouts)
+    result = train.load_run(args.dir)
+    task = result.task
+    M = int(next(iter(task._split(args.split).values())).shape[0])
+    if not 0 <= args.mdp < M:
+        raise UsageError(f"--mdp {args.mdp}: the {args.split} split of {task.name} has {M} MDPs (0..{M - 1})")
+    if args.images:
+        if task.image_shape is None:
+            raise UsageError(f"--images: task {task.name!r} has no camera observation")
+        out_dir = os.path.join(args.dir, f"images_{args.split}")
+        paths = video.save_observation_images(task, out_dir, split=args.split)
+        print(f"wrote {len(paths)} camera images (t = 0, one per MDP) to {out_dir}")
+    out = args.output or os.path.join(args.dir, f"rollout_{args.split}_mdp{args.mdp}.gif")
+    if os.path.splitext(out)[1].lower() not in (".gif", ".mp4"):
+        raise UsageError(f"--output {out}: the file must end in .gif or .mp4")
+    try:
+        info = video.render_rollouts(task, result.policy, out, split=args.split, mdp=args.mdp, seed=args.seed,
+                                     num_rollouts=args.rollouts, noise=not args.mean,
+                                     backend=result.trainer.config.part(result.method).backend,
+                                     width=args.width, height=args.height)
+    except video.RenderError as e:
+        raise UsageError(str(e)) from None
+    ok = ", ".join("success" if s else "failure" for s in info["success"])
+    print(f"wrote {out} ({info['frames']} frames; {ok})")
 
 
 def cmd_envs(args):
@@ -232,7 +289,8 @@ def cmd_envs(args):
             M = next(iter(p.values())).shape[0]
             pol = LinearGaussianPolicy(jnp.zeros((M, task.T, task.dU, task.dX)), jnp.zeros((M, task.T, task.dU)),
                                        jnp.tile(jnp.eye(task.dU) * 0.1, (M, task.T, 1, 1)))
-            tr = rollout.sample(task, p, pol, jax.random.PRNGKey(0), 2, labeled=True)
+            tr = jax.jit(lambda p, pol, k: rollout.sample(task, p, pol, k, 2, labeled=True))(
+                p, pol, jax.random.PRNGKey(0))
             print(f"  random controller: mean true cost {float(tr.cost.sum(-1).mean()):.3g}, success "
                   f"{float(np.mean(jax.vmap(jax.vmap(task.success))(tr.x))):.2f}")
 
@@ -242,8 +300,11 @@ def cmd_demo(args):
     from s3g_jax import train
 
     config = _config(args.task, args.set)
+    if args.resume and args.overwrite:
+        raise UsageError("--resume and --overwrite exclude each other")
     out = args.out or os.path.join("runs", f"demo_{args.task}")
-    train.train(args.task, "s3g", config, args.seed, out, resume=args.resume, progress=not args.quiet)
+    train.train(args.task, "s3g", config, args.seed, out, resume=args.resume, progress=not args.quiet,
+                overwrite=args.overwrite)
     rl_dir = os.path.join(out, "rl")
     with open(os.path.join(rl_dir, "eval.json")) as f:
         rl = json.load(f)
@@ -260,61 +321,98 @@ def cmd_demo(args):
     print(f"run directory: {out} (learning curves: {rl_dir}/learning_curve.png, {out}/learning_curve.png)")
 
 
+def benchmark_names() -> list:
+    """The runnable modules of the ``benchmarks`` package (those with a ``__main__`` block)."""
+    import importlib.util
+    import pkgutil
+
+    spec = importlib.util.find_spec("benchmarks")
+    if spec is None or not spec.submodule_search_locations:
+        return []
+    names = []
+    for info in pkgutil.iter_modules(spec.submodule_search_locations):
+        if info.name.startswith("_"):
+            continue
+        path = os.path.join(info.module_finder.path, info.name + ".py")
+        try:
+            with open(path) as f:
+                if "__main__" in f.read():
+                    names.append(info.name)
+        except OSError:
+            continue
+    return sorted(names)
+
+
 def cmd_bench(args):
-    import importlib
     import runpy
 
-    names = ["env_throughput", "functions", "iteration", "table1", "scaling"]
+    names = benchmark_names()
+    if not names:
+        raise UsageError("no benchmarks found (the benchmarks package is not installed)")
     chosen = [args.name] if args.name else names
     for n in chosen:
         if n not in names:
             raise UsageError(f"unknown benchmark {n!r}; choose one of {', '.join(names)}")
+    for n in chosen:
         mod = f"benchmarks.{n}"
-        try:
-            importlib.import_module(mod)
-        except ImportError as e:
-            raise UsageError(f"benchmark {n!r} is not available: {e}") from None
+        saved = sys.argv
         sys.argv = [mod] + list(args.extra or [])
-        runpy.run_module(mod, run_name="__main__")
+        try:
+            runpy.run_module(mod, run_name="__main__", alter_sys=True)
+        finally:
+            sys.argv = saved
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="s3g", description="Semi-supervised skill generalization (S3G) in JAX/MJX.")
-    sub = p.add_subparsers(dest="command", required=True)
+    p = argparse.ArgumentParser(prog="s3g", description="Semi-supervised skill generalization (S3G) in JAX/MJX.",
+                                epilog="s3g COMMAND --help shows each command's options.")
+    imports = argparse.ArgumentParser(add_help=False)
+    imports.add_argument("--import", dest="imports", action="append", metavar="MODULE_OR_FILE",
+                         help="a module or Python file that registers your own tasks (repeatable; also "
+                              "$S3G_JAX_IMPORT, comma-separated)")
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
-    def common(sp, task=True):
-        if task:
-            sp.add_argument("task", help="task name (s3g envs lists them)")
-        sp.add_argument("--seed", type=int, default=0, help="training seed (default 0)")
+    def settings(sp):
         sp.add_argument("--set", action="append", metavar="KEY=VALUE",
-                        help="override a config field, e.g. --set s3g.kl_step=0.5 --set num_demos=5")
-        sp.add_argument("--quiet", action="store_true", help="no progress bar")
+                        help="override a config field, e.g. --set s3g.kl_step=0.5 --set num_demos=5 "
+                             "(repeatable; dotted paths into the task's ExperimentConfig)")
 
-    sp = sub.add_parser("run", help="train one method on one task")
-    common(sp)
+    sp = sub.add_parser("run", parents=[imports], help="train one method on one task",
+                        description="Train one method on one task, with checkpoints after every iteration.")
+    sp.add_argument("task", help="task name (s3g envs lists them)")
     sp.add_argument("--method", choices=METHOD_CHOICES, default="s3g", help="which method (default s3g)")
+    sp.add_argument("--seed", type=int, default=0, help="training seed (default 0)")
+    settings(sp)
     sp.add_argument("--out", help="run directory (default runs/TASK_METHOD_seedN)")
     sp.add_argument("--resume", action="store_true", help="continue from the last checkpoint in --out")
-    sp.add_argument("--tensorboard", action="store_true", help="also write TensorBoard event files")
-    sp.add_argument("--stop-after", type=int, help="stop after this many iterations (resume later)")
+    sp.add_argument("--overwrite", action="store_true", help="start afresh, deleting an earlier run in --out")
+    sp.add_argument("--stop-after", type=int, metavar="K", help="stop after K iterations (continue with --resume)")
+    sp.add_argument("--tensorboard", action="store_true", help="also write TensorBoard event files (OUT/tensorboard)")
+    sp.add_argument("--quiet", action="store_true", help="no progress line")
     sp.set_defaults(func=cmd_run)
 
-    sp = sub.add_parser("demo", help="RL policy then S3G on one task; print RL vs S3G (the default job)")
+    sp = sub.add_parser("demo", parents=[imports], help="RL policy then S3G on one task; print RL vs S3G",
+                        description="Train the RL policy, then S3G from it, and print their success side by side.")
     sp.add_argument("task", nargs="?", default="obstacle", help="task (default obstacle)")
-    sp.add_argument("--seed", type=int, default=0)
-    sp.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a config field")
+    sp.add_argument("--seed", type=int, default=0, help="training seed (default 0)")
+    settings(sp)
     sp.add_argument("--out", help="run directory (default runs/demo_TASK)")
-    sp.add_argument("--resume", action="store_true")
-    sp.add_argument("--quiet", action="store_true")
+    sp.add_argument("--resume", action="store_true", help="continue an interrupted demo")
+    sp.add_argument("--overwrite", action="store_true", help="start afresh, deleting an earlier demo in --out")
+    sp.add_argument("--quiet", action="store_true", help="no progress line")
     sp.set_defaults(func=cmd_demo)
 
-    sp = sub.add_parser("eval", help="success of a trained run over its task's test sweep")
-    sp.add_argument("dir", help="run directory")
-    sp.add_argument("--rollouts", type=int, default=10, help="noisy rollouts per MDP (default 10)")
-    sp.add_argument("--seed", type=int, default=12345)
+    sp = sub.add_parser("eval", parents=[imports], help="success of a trained run over its task's test sweep",
+                        description="Evaluate the newest checkpoint of a run directory over the labeled, "
+                                    "unlabeled and test MDPs and print the success table.")
+    sp.add_argument("dir", help="run directory (the --out of s3g run)")
+    sp.add_argument("--rollouts", type=int, help="noisy rollouts per MDP (default: the config's eval_rollouts)")
+    sp.add_argument("--seed", type=int, help="evaluation seed (default: the one used at the end of training)")
     sp.set_defaults(func=cmd_eval)
 
-    sp = sub.add_parser("table", help="Table 1 and Figure 3: every method on every task, several seeds")
+    sp = sub.add_parser("table", help="Table 1 and Figure 3: every method on every task, several seeds",
+                        description="Every method on every task for several seeds: docs/results/table1.md "
+                                    "and figure3_<task>.png.")
     sp.add_argument("--tasks", nargs="*", default=None, help="tasks (default: the four of the paper)")
     sp.add_argument("--methods", nargs="*", default=None, choices=METHOD_CHOICES)
     sp.add_argument("--seeds", type=int, default=3, help="training seeds (default 3)")
@@ -322,44 +420,68 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--quick", action="store_true", help="tiny budgets (a smoke test, not the paper's numbers)")
     sp.set_defaults(func=cmd_table)
 
-    sp = sub.add_parser("render", help="a GIF/MP4 of a trained policy's rollouts")
+    sp = sub.add_parser("render", parents=[imports], help="a GIF/MP4 of a trained policy's rollouts",
+                        description="Roll the trained policy out in one MDP and render it with MuJoCo's "
+                                    "offscreen renderer (headless: MUJOCO_GL=egl or osmesa).")
     sp.add_argument("dir", help="run directory")
-    sp.add_argument("--mdp", type=int, default=0, help="index of the MDP in the split")
-    sp.add_argument("--split", default="test", choices=("labeled", "unlabeled", "test"))
-    sp.add_argument("--output", help="output file (.gif or .mp4)")
-    sp.add_argument("--seed", type=int, default=0)
+    sp.add_argument("--split", default="test", choices=("labeled", "unlabeled", "test"),
+                    help="which MDPs (default test)")
+    sp.add_argument("--mdp", type=int, default=0, help="index of the MDP in the split (default 0)")
+    sp.add_argument("--rollouts", type=int, default=1, help="rollouts, one after the other (default 1)")
+    sp.add_argument("--mean", action="store_true", help="the policy's mean actions (no exploration noise)")
+    sp.add_argument("--output", help="output file, .gif or .mp4 (default DIR/rollout_SPLIT_mdpK.gif)")
+    sp.add_argument("--width", type=int, default=320, help="frame width in pixels (default 320)")
+    sp.add_argument("--height", type=int, default=240, help="frame height in pixels (default 240)")
+    sp.add_argument("--images", action="store_true",
+                    help="vision tasks: also save each MDP's t = 0 camera image as PNG (DIR/images_SPLIT/)")
+    sp.add_argument("--seed", type=int, default=0, help="rollout noise seed (default 0)")
     sp.set_defaults(func=cmd_render)
 
-    sp = sub.add_parser("envs", help="list the task families")
+    sp = sub.add_parser("envs", parents=[imports], help="list the task families",
+                        description="List every registered task family with its dimensions and MDP splits.")
     sp.add_argument("--rollout", action="store_true", help="also roll out a random controller")
     sp.set_defaults(func=cmd_envs)
 
-    sp = sub.add_parser("bench", help="run the benchmarks (JSON in benchmarks/results)")
+    sp = sub.add_parser("bench", help="run the benchmarks (JSON in benchmarks/results)",
+                        description="Run one benchmark module of benchmarks/ (default: all of them).")
     sp.add_argument("name", nargs="?", help="one benchmark (default: all)")
     sp.add_argument("extra", nargs=argparse.REMAINDER, help="arguments passed to the benchmark")
     sp.set_defaults(func=cmd_bench)
     return p
 
 
-def main(argv=None) -> int:
-    from s3g_jax import cache
+def _headless_gl() -> None:
+    """Pick a headless OpenGL backend for mujoco before it is first imported."""
+    if sys.platform.startswith("linux") and "MUJOCO_GL" not in os.environ and "mujoco" not in sys.modules \
+            and not os.environ.get("DISPLAY") and not os.environ.get("WAYLAND_DISPLAY"):
+        os.environ["MUJOCO_GL"] = "egl"
 
-    cache.enable()
+
+def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
-    from s3g_jax import train
+    _headless_gl()
+    with contextlib.redirect_stdout(io.StringIO()):  # mjx reports its optional GPU backend on stdout
+        import mujoco.mjx  # noqa: F401
+
+    import jax
+
+    from s3g_jax import cache, train
     from s3g_jax.algo import methods
 
+    if not jax.config.jax_compilation_cache_dir:  # keep a cache the caller configured
+        cache.enable()
     try:
+        _load_imports(args)
         args.func(args)
-    except (UsageError, train.CheckpointError, methods.TrainingDiverged) as e:
+    except (UsageError, train.CheckpointError) as e:
         print(f"s3g: error: {e}", file=sys.stderr)
-        return 2
-    except ValueError as e:  # bad config values raise ValueError naming the field
+        return EXIT_USAGE
+    except methods.TrainingDiverged as e:
         print(f"s3g: error: {e}", file=sys.stderr)
-        return 2
+        return EXIT_DIVERGED
     except KeyboardInterrupt:
-        print("s3g: interrupted (resume with --resume)", file=sys.stderr)
-        return 130
+        print("s3g: interrupted (continue with --resume)", file=sys.stderr)
+        return EXIT_INTERRUPTED
     return 0
 
 

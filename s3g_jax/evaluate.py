@@ -33,21 +33,32 @@ def broadcast_controllers(policy: LinearGaussianPolicy, M: int) -> LinearGaussia
 
 
 def success_rate(task: Task, params, policy: Union[LinearGaussianPolicy, NetworkPolicy], key: jax.Array,
-                 num_rollouts: int, backend: str = "mjx", smooth_noise: bool = True) -> jax.Array:
-    """Fraction of ``num_rollouts`` noisy rollouts that succeed in each MDP of ``params``: [M]."""
+                 num_rollouts: int, backend: str = "mjx", smooth_noise: bool = True,
+                 noise_scale: float = 1.0) -> jax.Array:
+    """Fraction of ``num_rollouts`` rollouts that succeed in each MDP of ``params``: [M].
+
+    noise_scale 1 runs the policy with its own exploration noise (the original's
+    evaluation); 0 runs its mean (then one rollout per MDP says it all: the initial
+    states are deterministic).
+    """
     M = int(jax.tree_util.tree_leaves(params)[0].shape[0])
     if isinstance(policy, LinearGaussianPolicy):
         policy = broadcast_controllers(policy, M)
     traj = rollout.sample(task, params, policy, key, num_rollouts, labeled=False, smooth_noise=smooth_noise,
-                          backend=backend)
+                          backend=backend, noise_scale=noise_scale)
     ok = jax.vmap(jax.vmap(task.success))(traj.x)
     return jnp.mean(ok.astype(jnp.float32), axis=1)
 
 
 def evaluate(task: Task, policy, key: jax.Array, num_rollouts: int, backend: str = "mjx",
-             smooth_noise: bool = True) -> dict:
-    """Success over the labeled, unlabeled and test-sweep MDPs (host numpy arrays)."""
-    run = jax.jit(lambda p, pol, k: success_rate(task, p, pol, k, num_rollouts, backend, smooth_noise))
+             smooth_noise: bool = True, noise: bool = True) -> dict:
+    """Success over the labeled, unlabeled and test-sweep MDPs (host numpy arrays).
+
+    noise False evaluates the policy's mean (one rollout per MDP).
+    """
+    n = num_rollouts if noise else 1
+    scale = 1.0 if noise else 0.0
+    run = jax.jit(lambda p, pol, k: success_rate(task, p, pol, k, n, backend, smooth_noise, scale))
     out = {}
     for i, (name, params) in enumerate(
             (("labeled", task.labeled()), ("unlabeled", task.unlabeled()), ("test", task.test_sweep()))):

@@ -1,42 +1,105 @@
 """The outer loop: compiled iterations, checkpoints, metrics, progress. The only module with I/O.
 
     result = train.train("reacher_mass", "s3g", out_dir="runs/reacher_s3g")
+    result = train.load_run("runs/reacher_s3g")        # the latest checkpoint, no training
 
 Layout of ``out_dir``:
-  config.json        the experiment config of the run (checked on --resume)
+  config.json        the run: task, method, seed and experiment config (checked on resume)
   metrics.jsonl      one JSON line per iteration
-  checkpoints/       orbax checkpoints of the whole training state (the last few)
+  checkpoints/       orbax checkpoints of the whole training state after every iteration
+                     (the last ``keep``), each with a manifest of its files' sizes and hashes
   eval.json          success over the labeled / unlabeled / test MDPs after training
   learning_curve.png cost and success per iteration
+  tensorboard/       TensorBoard event files (``tensorboard=True``)
   rl/                the RL run that S3G and regression start from (itself resumable)
 
 Metrics leave the compiled step as a pytree and are copied to the host here, after
-the step returns, never inside it.
+the step returns, never inside it. A step whose metrics hold a non-finite quantity is
+not checkpointed: the run stops with ``methods.TrainingDiverged`` and the previous
+checkpoint stays the newest.
+
+Resuming restores the newest checkpoint whose files match its manifest and that orbax
+can read (an unreadable one is reported and skipped, and removed with every newer one);
+a resumed run ends bit-identical to an uninterrupted one on the same machine.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import os
 import shutil
+import socket
+import struct
 import sys
 import time
+import typing
+from collections import OrderedDict
 from typing import Optional
 
 import jax
 import numpy as np
 
 from s3g_jax import evaluate as evaluate_lib
-from s3g_jax.algo import methods
+from s3g_jax.algo import mdgps, methods
 
 
 class CheckpointError(RuntimeError):
-    pass
+    """A run directory cannot be resumed or loaded (incompatible config, no readable checkpoint)."""
 
 
+MANIFEST = "s3g_manifest.json"
+TIMING_KEYS = ("seconds", "compile_seconds")
+
+
+# ---------------------------------------------------------------------- configs
 def config_to_dict(config) -> dict:
     return json.loads(json.dumps(dataclasses.asdict(config), default=str))
+
+
+def config_from_dict(base, values: dict):
+    """``base`` (an experiment config dataclass) with the fields of ``values`` (its JSON form)."""
+
+    def build(dc, vals):
+        hints = typing.get_type_hints(type(dc))
+        kw = {}
+        for f in dataclasses.fields(dc):
+            cur = getattr(dc, f.name)
+            v = vals.get(f.name, cur) if isinstance(vals, dict) else cur
+            if dataclasses.is_dataclass(cur):
+                v = build(cur, v if isinstance(v, dict) else {})
+            elif isinstance(v, list):
+                v = tuple(v)
+            elif hints.get(f.name) is float and isinstance(v, int) and not isinstance(v, bool):
+                v = float(v)
+            kw[f.name] = v
+        return dataclasses.replace(dc, **kw)
+
+    return build(base, values)
+
+
+def _flat(d: dict, prefix: str = "") -> dict:
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(_flat(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def config_diff(old: dict, new: dict) -> list:
+    """``["key: old -> new", ...]`` for the dotted keys that differ."""
+    a, b = _flat(old), _flat(new)
+    return [f"{k}: {a.get(k, '(absent)')!r} -> {b.get(k, '(absent)')!r}"
+            for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k)]
+
+
+def _default_config(task_name: str):
+    from s3g_jax import registry
+
+    return registry.config(task_name)
 
 
 def _jsonable(v):
@@ -46,6 +109,7 @@ def _jsonable(v):
     return a.tolist() if a.ndim else a.item()
 
 
+# ---------------------------------------------------------------------- progress and metrics
 class Progress:
     """A one-line live progress display (stderr), updated after every iteration."""
 
@@ -59,7 +123,8 @@ class Progress:
             return
         done = i + 1
         width = 20
-        bar = "#" * int(width * done / self.total) + "-" * (width - int(width * done / self.total))
+        fill = int(width * done / self.total)
+        bar = "#" * fill + "-" * (width - fill)
         parts = [f"{self.label} [{bar}] {done}/{self.total}", f"samples {row['samples']}"]
         for key, name in (("success_train", "succ"), ("cost", "cost"), ("true_cost", "true cost"),
                           ("reward_corr", "corr")):
@@ -86,115 +151,459 @@ def _summary_row(i: int, metrics: dict, samples: int, seconds: float, compile_se
     return row
 
 
+def non_finite(metrics: dict) -> list:
+    """Names of the non-finite quantities of one iteration's host metrics ([] if all finite)."""
+    bad = [k for k, v in metrics.items()
+           if np.issubdtype(np.asarray(v).dtype, np.floating) and not np.all(np.isfinite(np.asarray(v)))]
+    if not bool(np.all(np.asarray(metrics.get("finite", True)))) and not bad:
+        bad = ["policy, controller or reward parameters"]
+    return bad
+
+
+def _read_metrics(path: str) -> list:
+    if not os.path.exists(path):
+        return []
+    rows = []
+    with open(path) as f:
+        for line in f:
+            if line.strip():
+                try:
+                    rows.append(json.loads(line))
+                except json.JSONDecodeError:  # a line cut by an interruption
+                    break
+    return rows
+
+
+def _write_metrics(path: str, rows: list) -> None:
+    tmp = path + ".tmp"
+    with open(tmp, "w") as f:
+        for r in rows:
+            f.write(json.dumps(r) + "\n")
+    os.replace(tmp, path)
+
+
+# ---------------------------------------------------------------------- TensorBoard
+def _crc32c_table():
+    table = []
+    for i in range(256):
+        c = i
+        for _ in range(8):
+            c = (c >> 1) ^ 0x82F63B78 if c & 1 else c >> 1
+        table.append(c)
+    return table
+
+
+_CRC_TABLE = _crc32c_table()
+
+
+def crc32c(data: bytes) -> int:
+    c = 0xFFFFFFFF
+    for b in data:
+        c = _CRC_TABLE[(c ^ b) & 0xFF] ^ (c >> 8)
+    return c ^ 0xFFFFFFFF
+
+
+def _masked_crc(data: bytes) -> int:
+    c = crc32c(data)
+    return (((c >> 15) | (c << 17)) + 0xA282EAD8) & 0xFFFFFFFF
+
+
+def _varint(n: int) -> bytes:
+    out = bytearray()
+    n &= (1 << 64) - 1
+    while True:
+        b = n & 0x7F
+        n >>= 7
+        if n:
+            out.append(b | 0x80)
+        else:
+            out.append(b)
+            return bytes(out)
+
+
+def _field_bytes(number: int, payload: bytes) -> bytes:
+    return _varint(number << 3 | 2) + _varint(len(payload)) + payload
+
+
+class EventWriter:
+    """Scalars in TensorBoard's event-file format (TFRecord-framed ``Event`` protos), with
+    no dependency: ``events.out.tfevents.<time>.<host>`` in ``logdir``."""
+
+    def __init__(self, logdir: str):
+        os.makedirs(logdir, exist_ok=True)
+        name = f"events.out.tfevents.{int(time.time())}.{socket.gethostname()}.s3g"
+        self.path = os.path.join(logdir, name)
+        self.f = open(self.path, "ab")
+        self._write(self._event(0, _field_bytes(3, b"brain.Event:2")))
+
+    @staticmethod
+    def _event(step: int, body: bytes) -> bytes:
+        return b"\x09" + struct.pack("<d", time.time()) + b"\x10" + _varint(int(step)) + body
+
+    def _write(self, data: bytes) -> None:
+        header = struct.pack("<Q", len(data))
+        self.f.write(header + struct.pack("<I", _masked_crc(header)) + data + struct.pack("<I", _masked_crc(data)))
+
+    def scalar(self, tag: str, value: float, step: int) -> None:
+        val = _field_bytes(1, tag.encode()) + b"\x15" + struct.pack("<f", float(value))
+        self._write(self._event(step, _field_bytes(5, _field_bytes(1, val))))
+
+    def flush(self) -> None:
+        self.f.flush()
+
+    def close(self) -> None:
+        self.f.close()
+
+
+def read_events(path: str) -> list:
+    """``[(step, tag, value), ...]`` of the scalars in an event file (CRCs checked)."""
+    out = []
+    with open(path, "rb") as f:
+        data = f.read()
+    pos = 0
+    while pos < len(data):
+        (n,) = struct.unpack_from("<Q", data, pos)
+        if struct.unpack_from("<I", data, pos + 8)[0] != _masked_crc(data[pos:pos + 8]):
+            raise ValueError(f"{path}: bad length checksum at byte {pos}")
+        rec = data[pos + 12:pos + 12 + n]
+        if struct.unpack_from("<I", data, pos + 12 + n)[0] != _masked_crc(rec):
+            raise ValueError(f"{path}: bad data checksum at byte {pos}")
+        pos += 16 + n
+        step, tags = 0, []
+        for num, val in _proto_fields(rec):
+            if num == 2:
+                step = val
+            elif num == 5:
+                for vnum, vbytes in _proto_fields(val):
+                    if vnum == 1:
+                        d = dict(_proto_fields(vbytes))
+                        tags.append((d[1].decode(), struct.unpack("<f", d[2])[0]))
+        out += [(step, t, v) for t, v in tags]
+    return out
+
+
+def _proto_fields(buf: bytes):
+    pos = 0
+    while pos < len(buf):
+        key, pos = _read_varint(buf, pos)
+        num, wire = key >> 3, key & 7
+        if wire == 0:
+            val, pos = _read_varint(buf, pos)
+        elif wire == 1:
+            val, pos = buf[pos:pos + 8], pos + 8
+        elif wire == 2:
+            n, pos = _read_varint(buf, pos)
+            val, pos = buf[pos:pos + n], pos + n
+        elif wire == 5:
+            val, pos = buf[pos:pos + 4], pos + 4
+        else:
+            raise ValueError(f"unsupported wire type {wire}")
+        yield num, val
+
+
+def _read_varint(buf: bytes, pos: int):
+    shift = result = 0
+    while True:
+        b = buf[pos]
+        pos += 1
+        result |= (b & 0x7F) << shift
+        shift += 7
+        if not b & 0x80:
+            return result, pos
+
+
+# ---------------------------------------------------------------------- checkpoints
+def _file_digest(path: str) -> str:
+    h = hashlib.blake2b(digest_size=16)
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def _step_files(step_dir: str) -> dict:
+    files = {}
+    for root, _, names in os.walk(step_dir):
+        for n in names:
+            p = os.path.join(root, n)
+            rel = os.path.relpath(p, step_dir)
+            if rel != MANIFEST:
+                files[rel] = [os.path.getsize(p), _file_digest(p)]
+    return files
+
+
 class _Checkpoints:
-    """The whole training state after every iteration, the last ``keep`` kept (orbax)."""
+    """The whole training state after every iteration, the last ``keep`` kept (orbax), each
+    step directory with a manifest of its files (size and hash) written after orbax's commit."""
 
     def __init__(self, directory: str, keep: int = 3):
         import orbax.checkpoint as ocp
 
         self.ocp = ocp
         self.directory = os.path.abspath(directory)
-        self.manager = ocp.CheckpointManager(
-            self.directory, options=ocp.CheckpointManagerOptions(max_to_keep=keep, create=True,
-                                                                 enable_async_checkpointing=False))
+        self.keep = keep
+        self.manager = None
+
+    def _open(self):
+        if self.manager is None:
+            ocp = self.ocp
+            self.manager = ocp.CheckpointManager(
+                self.directory, options=ocp.CheckpointManagerOptions(max_to_keep=self.keep, create=True,
+                                                                     enable_async_checkpointing=False))
+        return self.manager
+
+    def steps(self) -> list:
+        """The step directories on disk (complete or not), oldest first."""
+        if not os.path.isdir(self.directory):
+            return []
+        return sorted(int(n) for n in os.listdir(self.directory)
+                      if n.isdigit() and os.path.isdir(os.path.join(self.directory, n)))
 
     def save(self, step: int, state) -> None:
-        self.manager.save(step, args=self.ocp.args.StandardSave(state))
-        self.manager.wait_until_finished()
+        m = self._open()
+        m.save(step, args=self.ocp.args.StandardSave(state))
+        m.wait_until_finished()
+        step_dir = os.path.join(self.directory, str(step))
+        manifest = {"step": step, "files": _step_files(step_dir)}
+        tmp = os.path.join(step_dir, MANIFEST + ".tmp")
+        with open(tmp, "w") as f:
+            json.dump(manifest, f)
+        os.replace(tmp, os.path.join(step_dir, MANIFEST))
 
-    def steps(self):
-        return sorted(self.manager.all_steps())
+    def _verify(self, step: int) -> None:
+        step_dir = os.path.join(self.directory, str(step))
+        path = os.path.join(step_dir, MANIFEST)
+        if not os.path.exists(path):
+            raise CheckpointError("its manifest is missing (the save did not complete)")
+        with open(path) as f:
+            try:
+                expected = json.load(f)["files"]
+            except (json.JSONDecodeError, KeyError):
+                raise CheckpointError("its manifest is unreadable") from None
+        for rel, (size, digest) in expected.items():
+            p = os.path.join(step_dir, rel)
+            if not os.path.exists(p):
+                raise CheckpointError(f"file {rel} is missing")
+            if os.path.getsize(p) != size:
+                raise CheckpointError(f"file {rel} has {os.path.getsize(p)} bytes, {size} were written")
+            if _file_digest(p) != digest:
+                raise CheckpointError(f"file {rel} differs from what was written")
 
-    def restore_latest(self, template):
-        """(step, state) of the newest readable checkpoint; a corrupt one is reported and skipped."""
+    def restore_latest(self, abstract, warn=sys.stderr):
+        """(step, state) of the newest intact checkpoint.
+
+        ``abstract``: the state's structure with ``jax.ShapeDtypeStruct`` leaves. A partial
+        or corrupt checkpoint is reported on ``warn`` and skipped; it and every newer step
+        directory are removed, so training continues from the restored step.
+        """
         steps = self.steps()
         if not steps:
-            raise CheckpointError(f"no checkpoint in {self.directory}: run without --resume to start afresh")
-        abstract = jax.tree.map(lambda a: jax.ShapeDtypeStruct(np.shape(a), np.asarray(a).dtype)
-                                if hasattr(a, "shape") else a, template)
+            raise CheckpointError(f"no checkpoint in {self.directory}")
+        bad = []
         for step in reversed(steps):
             try:
-                state = self.manager.restore(step, args=self.ocp.args.StandardRestore(abstract))
-                return step, state
+                self._verify(step)
+                state = self._open().restore(step, args=self.ocp.args.StandardRestore(abstract))
+                got = jax.tree.structure(state)
+                if got != jax.tree.structure(abstract):
+                    raise CheckpointError(f"it holds a different state structure ({got})")
             except Exception as e:  # a partial or corrupt checkpoint: fall back to the previous one
-                print(f"warning: checkpoint {step} in {self.directory} is unreadable ({type(e).__name__}: "
-                      f"{str(e).splitlines()[0][:200]}); falling back to the previous one", file=sys.stderr)
-        raise CheckpointError(f"no readable checkpoint in {self.directory} (tried steps {steps})")
+                msg = str(e).strip().splitlines()[0][:300] if str(e).strip() else type(e).__name__
+                older = [s for s in steps if s < step]
+                then = f"falling back to checkpoint {older[-1]}" if older else "no older checkpoint is left"
+                print(f"warning: checkpoint {step} in {self.directory} is unreadable ({msg}); {then}",
+                      file=warn)
+                bad.append(step)
+                continue
+            self._remove(s for s in steps if s > step)
+            return step, state
+        raise CheckpointError(f"no readable checkpoint in {self.directory} (tried steps "
+                              f"{', '.join(map(str, reversed(steps)))}); start afresh with --overwrite")
+
+    def _remove(self, steps) -> None:
+        steps = list(steps)
+        for s in steps:
+            shutil.rmtree(os.path.join(self.directory, str(s)), ignore_errors=True)
+        if steps and self.manager is not None:
+            self.manager.close()
+            self.manager = None
 
     def close(self):
-        self.manager.close()
+        if self.manager is not None:
+            self.manager.close()
+            self.manager = None
 
 
-def _check_config(out_dir: str, cfg_dict: dict, resume: bool) -> None:
+def _abstract(tree):
+    return jax.tree.map(lambda a: jax.ShapeDtypeStruct(np.shape(a), a.dtype), tree)
+
+
+# ---------------------------------------------------------------------- run directories
+def _read_meta(out_dir: str) -> Optional[dict]:
     path = os.path.join(out_dir, "config.json")
-    if resume and os.path.exists(path):
-        with open(path) as f:
-            old = json.load(f)
-        if old != cfg_dict:
-            diff = sorted(k for k in set(old) | set(cfg_dict) if old.get(k) != cfg_dict.get(k))
+    if not os.path.exists(path):
+        return None
+    with open(path) as f:
+        try:
+            return json.load(f)
+        except json.JSONDecodeError:
+            raise CheckpointError(f"{path} is not valid JSON; use a new --out directory or --overwrite") from None
+
+
+def _check_config(out_dir: str, meta: dict, resume: bool) -> None:
+    old = _read_meta(out_dir)
+    if resume and old is not None:
+        what = {k: old.get(k) for k in ("task", "method", "seed")}
+        now = {k: meta[k] for k in ("task", "method", "seed")}
+        diff = [f"{k}: {what[k]!r} -> {now[k]!r}" for k in what if what[k] != now[k]]
+        diff += config_diff(old.get("config", {}), meta["config"])
+        if diff:
+            shown = "; ".join(diff[:6]) + (f"; and {len(diff) - 6} more" if len(diff) > 6 else "")
             raise CheckpointError(
-                f"the checkpoints in {out_dir} come from an incompatible config (differs in: {', '.join(diff)}); "
-                f"resume with the same settings or use a new --out directory")
-    with open(path, "w") as f:
-        json.dump(cfg_dict, f, indent=1)
+                f"cannot resume {out_dir}: its checkpoints come from an incompatible config ({shown}). "
+                f"Resume with the same settings, start afresh with --overwrite, or use another --out")
+    tmp = os.path.join(out_dir, "config.json.tmp")
+    with open(tmp, "w") as f:
+        json.dump(meta, f, indent=1)
+    os.replace(tmp, os.path.join(out_dir, "config.json"))
+
+
+def _clear(out_dir: str) -> None:
+    for name in ("checkpoints", "tensorboard", "rl"):
+        shutil.rmtree(os.path.join(out_dir, name), ignore_errors=True)
+    for name in ("metrics.jsonl", "eval.json", "learning_curve.png", "config.json"):
+        p = os.path.join(out_dir, name)
+        if os.path.exists(p):
+            os.remove(p)
+
+
+# Trainers (and so their compiled iterations) shared by the runs of one process: a resumed
+# or repeated run of the same task, method, config and seed is not compiled again.
+_TRAINERS: "OrderedDict[tuple, methods.Trainer]" = OrderedDict()
+_TRAINER_CACHE_SIZE = 8
+
+
+def _trainer(task_name, method, config, seed, rl_result) -> methods.Trainer:
+    from s3g_jax import envs
+
+    if rl_result is not None:  # depends on the RL run's state: not shared
+        return methods.build(task_name, method, config, seed, rl_result)
+    try:
+        key = (task_name, id(envs.make(task_name)), method, config, seed)
+        hash(key)
+    except TypeError:
+        return methods.build(task_name, method, config, seed, rl_result)
+    if key in _TRAINERS:
+        _TRAINERS.move_to_end(key)
+        return _TRAINERS[key]
+    trainer = methods.build(task_name, method, config, seed, rl_result)
+    _TRAINERS[key] = trainer
+    while len(_TRAINERS) > _TRAINER_CACHE_SIZE:
+        _TRAINERS.popitem(last=False)
+    return trainer
+
+
+def clear_trainer_cache() -> None:
+    _TRAINERS.clear()
+
+
+def _initial_state(trainer: methods.Trainer):
+    """The fresh state, built by one compiled call (op-by-op it compiles hundreds of kernels)."""
+    init = jax.jit(trainer.init_fn)
+    return init(jax.random.PRNGKey(trainer.seed))
+
+
+def _needs_rl(method: str, config) -> bool:
+    return method in ("s3g", "regression") or (method == "oracle" and config.init_from_rl)
 
 
 def train(task_name: str, method: str, config=None, seed: int = 0, out_dir: Optional[str] = None,
           resume: bool = False, progress: bool = True, tensorboard: bool = False, keep: int = 3,
-          stop_after: Optional[int] = None, evaluate: bool = True, rl_result=None) -> methods.RunResult:
+          stop_after: Optional[int] = None, evaluate: bool = True, rl_result=None,
+          overwrite: bool = False) -> methods.RunResult:
     """Train ``method`` on ``task_name``; with ``out_dir``, checkpoint, log and evaluate there.
 
-    stop_after: stop after this many iterations (a resumable partial run).
+    config: the experiment config (default: the task's, ``registry.config``).
+    resume: continue from the newest intact checkpoint in ``out_dir`` (the config must match).
+    overwrite: start afresh in an ``out_dir`` that holds an earlier run (else that is an error).
+    stop_after: stop once this many iterations are done (a resumable partial run).
+    rl_result: the RL run that regression / S3G (and an oracle started from RL) build on;
+      default: trained (or resumed) in ``out_dir/rl``.
+
+    Raises ``CheckpointError`` (incompatible or unreadable run directory) and
+    ``methods.TrainingDiverged`` (a non-finite quantity; the last good checkpoint is kept).
     """
     methods._check_method(method)
     if config is None:
-        import experiments
-
-        config = experiments.get(task_name)
+        config = _default_config(task_name)
     config.validate()
+    if stop_after is not None and stop_after < 0:
+        raise ValueError(f"stop_after must be >= 0, got {stop_after}")
     if out_dir is None:
         return methods.run(task_name, method, config, seed, rl_result)
     os.makedirs(out_dir, exist_ok=True)
-    cfg_dict = {"task": task_name, "method": method, "seed": seed, "config": config_to_dict(config)}
-    _check_config(out_dir, cfg_dict, resume)
-
-    if method in ("s3g", "regression") or (method == "oracle" and config.init_from_rl):
-        if rl_result is None:
-            rl_result = train(task_name, "rl", config, seed, os.path.join(out_dir, "rl"), resume=resume,
-                              progress=progress, keep=keep, evaluate=evaluate)
-    trainer = methods.build(task_name, method, config, seed, rl_result)
-    state = trainer.init()
     ckpt = _Checkpoints(os.path.join(out_dir, "checkpoints"), keep)
-    metrics_path = os.path.join(out_dir, "metrics.jsonl")
-    start = 0
-    if resume and ckpt.steps():
-        start, state = ckpt.restore_latest(state)
-        _truncate_metrics(metrics_path, start)
-    elif not resume and os.path.exists(metrics_path):
-        os.remove(metrics_path)
+    if overwrite:
+        _clear(out_dir)
+    elif not resume and (ckpt.steps() or os.path.exists(os.path.join(out_dir, "metrics.jsonl"))):
+        raise CheckpointError(f"{out_dir} holds an earlier run: pass --resume to continue it, --overwrite to "
+                              f"start afresh, or use another --out")
 
-    writer = _tensorboard(out_dir) if tensorboard else None
-    bar = Progress(f"{task_name}/{method} seed {seed}", trainer.iterations, progress)
-    history = _read_metrics(metrics_path)
+    from s3g_jax import registry
+
+    meta = {"task": task_name, "method": method, "seed": seed, "config": config_to_dict(config)}
+    if registry.source(task_name):
+        meta["source"] = registry.source(task_name)
+    needs_rl = _needs_rl(method, config)
+    rl_dir = None
+    if needs_rl:
+        rl_dir = os.path.join(out_dir, "rl") if rl_result is None else getattr(rl_result, "run_dir", None)
+        if rl_dir is not None:
+            meta["rl_dir"] = os.path.relpath(os.path.abspath(rl_dir), os.path.abspath(out_dir))
+    _check_config(out_dir, meta, resume)
+    if needs_rl and rl_result is None:
+        rl_result = train(task_name, "rl", config, seed, rl_dir, resume=resume, progress=progress,
+                          tensorboard=tensorboard, keep=keep, evaluate=evaluate)
+
+    trainer = _trainer(task_name, method, config, seed, rl_result)
+    metrics_path = os.path.join(out_dir, "metrics.jsonl")
+    start, state = 0, None
+    if resume and ckpt.steps():
+        abstract = _abstract(jax.eval_shape(trainer.init))
+        start, state = ckpt.restore_latest(abstract)
+        history = [r for r in _read_metrics(metrics_path) if r["iteration"] < start]
+        _write_metrics(metrics_path, history)
+    else:
+        history = []
+        if os.path.exists(metrics_path):
+            os.remove(metrics_path)
+    if state is None:
+        state = _initial_state(trainer)
+    else:
+        state = mdgps.commit(state)
+
+    writer = EventWriter(os.path.join(out_dir, "tensorboard")) if tensorboard else None
+    label = f"{task_name}/{method} seed {seed}"
+    bar = Progress(label, trainer.iterations, progress)
     cfg = trainer.config.part(method)
-    per_iter = trainer.algo.algo.M * cfg.num_samples if hasattr(trainer.algo, "algo") else \
-        trainer.algo.M * cfg.num_samples
+    inner = trainer.algo.algo if hasattr(trainer.algo, "algo") else trainer.algo
+    per_iter = inner.M * cfg.num_samples
     end = trainer.iterations if stop_after is None else min(trainer.iterations, stop_after)
+    ran = 0
     try:
         for i in range(start, end):
             t0 = time.perf_counter()
             new_state, metrics = trainer.step(state)
             host = jax.device_get(metrics)
             elapsed = time.perf_counter() - t0
-            compile_s = 0.0
-            if i == start:  # the first call of this process compiles; time one more call
-                compile_s = elapsed
-            try:
-                methods.check_finite(i, host)
-            except methods.TrainingDiverged as e:
+            compile_s = elapsed if i == start else 0.0  # the first call of this process compiles
+            bad = non_finite(host)
+            if bad:
+                kept = (f"the last good checkpoint (after iteration {i}) is kept in {ckpt.directory}"
+                        if i > 0 else "no checkpoint was written")
                 raise methods.TrainingDiverged(
-                    f"{task_name}/{method}: {e}; the last good checkpoint (iteration {i}) is kept in "
-                    f"{ckpt.directory}") from None
+                    f"{label}: training diverged at iteration {i + 1} of {trainer.iterations}: non-finite "
+                    f"{', '.join(bad)}; {kept}. Try a smaller step (kl_step) or different settings")
             state = new_state
             ckpt.save(i + 1, state)
             row = _summary_row(i, host, (i + 1) * per_iter, elapsed, compile_s)
@@ -203,55 +612,73 @@ def train(task_name: str, method: str, config=None, seed: int = 0, out_dir: Opti
             history.append(row)
             if writer is not None:
                 for k, v in row.items():
-                    if isinstance(v, float):
-                        writer.scalar(k, v, i)
+                    if isinstance(v, (int, float)) and not isinstance(v, bool) and k != "iteration":
+                        writer.scalar(f"{method}/{k}", v, i + 1)
+                writer.flush()
             bar.update(i, row)
+            ran += 1
     finally:
         ckpt.close()
         if writer is not None:
             writer.close()
     result = methods.RunResult(method, trainer.task, seed, trainer, state, history)
-    if evaluate and end == trainer.iterations:
+    result.run_dir = out_dir
+    result.iterations_done = max(start, end)
+    eval_path = os.path.join(out_dir, "eval.json")
+    if evaluate and end == trainer.iterations and (ran or not os.path.exists(eval_path)):
         ev = evaluate_lib.evaluate(trainer.task, result.policy, jax.random.PRNGKey(10_000 + seed),
-                                   config.eval_rollouts, backend=cfg.backend)
-        with open(os.path.join(out_dir, "eval.json"), "w") as f:
-            json.dump({k: _jsonable(v) for k, v in ev.items()}, f, indent=1)
+                                   config.eval_rollouts, backend=cfg.backend, smooth_noise=cfg.smooth_noise,
+                                   noise=config.eval_noise)
+        write_eval(out_dir, ev)
         plot_learning_curve(history, os.path.join(out_dir, "learning_curve.png"), f"{task_name} / {method}")
     return result
 
 
-def _read_metrics(path: str) -> list:
-    if not os.path.exists(path):
-        return []
-    with open(path) as f:
-        return [json.loads(line) for line in f if line.strip()]
+def write_eval(out_dir: str, ev: dict) -> None:
+    tmp = os.path.join(out_dir, "eval.json.tmp")
+    with open(tmp, "w") as f:
+        json.dump({k: _jsonable(v) for k, v in ev.items()}, f, indent=1)
+    os.replace(tmp, os.path.join(out_dir, "eval.json"))
 
 
-def _truncate_metrics(path: str, iterations: int) -> None:
-    rows = [r for r in _read_metrics(path) if r["iteration"] < iterations]
-    with open(path, "w") as f:
-        for r in rows:
-            f.write(json.dumps(r) + "\n")
+def read_run_meta(run_dir: str) -> dict:
+    """The ``config.json`` of a run directory (its task's module or file loaded if needed)."""
+    meta = _read_meta(run_dir)
+    if meta is None:
+        raise CheckpointError(f"{run_dir} is not a run directory (no config.json): pass the --out of an `s3g run`")
+    from s3g_jax import envs, registry
+
+    if meta["task"] not in envs.names() and meta.get("source"):
+        registry.load(meta["source"])
+    if meta["task"] not in envs.names():
+        raise CheckpointError(f"{run_dir}: task {meta['task']!r} is not registered; pass the module or file "
+                              f"that registers it with --import")
+    return meta
 
 
-class _TBWriter:
-    def __init__(self, logdir):
-        from tensorboardX import SummaryWriter  # optional dependency
-
-        self.w = SummaryWriter(logdir)
-
-    def scalar(self, k, v, step):
-        self.w.add_scalar(k, v, step)
-
-    def close(self):
-        self.w.close()
-
-
-def _tensorboard(out_dir):
+def load_run(run_dir: str, rl_result=None) -> methods.RunResult:
+    """The trained state of a run directory (its newest intact checkpoint), without training."""
+    meta = read_run_meta(run_dir)
+    task_name, method, seed = meta["task"], meta["method"], meta["seed"]
+    config = config_from_dict(_default_config(task_name), meta["config"])
+    if config_to_dict(config) != meta["config"]:
+        diff = config_diff(meta["config"], config_to_dict(config))
+        raise CheckpointError(f"{run_dir}: its config cannot be rebuilt ({'; '.join(diff[:4])})")
+    if _needs_rl(method, config) and rl_result is None:
+        rl_result = load_run(os.path.normpath(os.path.join(run_dir, meta.get("rl_dir", "rl"))))
+    trainer = _trainer(task_name, method, config, seed, rl_result)
+    ckpt = _Checkpoints(os.path.join(run_dir, "checkpoints"))
+    if not ckpt.steps():
+        raise CheckpointError(f"{run_dir} has no checkpoint yet (no iteration finished)")
     try:
-        return _TBWriter(os.path.join(out_dir, "tensorboard"))
-    except ImportError:
-        raise RuntimeError("TensorBoard logging needs the 'tensorboardX' package: pip install tensorboardX") from None
+        step, state = ckpt.restore_latest(_abstract(jax.eval_shape(trainer.init)))
+    finally:
+        ckpt.close()
+    history = [r for r in _read_metrics(os.path.join(run_dir, "metrics.jsonl")) if r["iteration"] < step]
+    result = methods.RunResult(method, trainer.task, seed, trainer, mdgps.commit(state), history)
+    result.run_dir = run_dir
+    result.iterations_done = step
+    return result
 
 
 def plot_learning_curve(history: list, path: str, title: str) -> None:
@@ -262,8 +689,8 @@ def plot_learning_curve(history: list, path: str, title: str) -> None:
 
     it = [r["iteration"] + 1 for r in history]
     fig, ax = plt.subplots(1, 2, figsize=(9, 3.2))
-    key = "true_cost" if all("true_cost" in r for r in history) else "cost"
-    ax[0].plot(it, [r[key] for r in history], "o-")
+    key = "true_cost" if history and all("true_cost" in r for r in history) else "cost"
+    ax[0].plot(it, [r.get(key, np.nan) for r in history], "o-")
     ax[0].set_xlabel("iteration")
     ax[0].set_ylabel("true cost of the samples" if key == "true_cost" else "optimised cost of the samples")
     ax[0].set_yscale("symlog")

@@ -206,8 +206,9 @@ class MDGPS:
     def initial_state_vectors(self) -> Array:
         """x_0 of every condition, [M, dX]."""
         keys = jax.random.split(jax.random.PRNGKey(0), self.M)
-        states = jax.vmap(self.task.reset)(self.params, keys)
-        return jax.vmap(self.task.state_vector)(states)
+        # Compiled: run op by op, the MJX reset costs hundreds of small compilations.
+        reset = jax.jit(lambda p, k: jax.vmap(self.task.state_vector)(jax.vmap(self.task.reset)(p, k)))
+        return reset(self.params, keys)
 
     def initial_controllers(self, x0: Array) -> LinearGaussianPolicy:
         c, task = self.config, self.task
