@@ -393,7 +393,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     sp = sub.add_parser("demo", parents=[imports], help="RL policy then S3G on one task; print RL vs S3G",
                         description="Train the RL policy, then S3G from it, and print their success side by side.")
-    sp.add_argument("task", nargs="?", default="obstacle", help="task (default obstacle)")
+    sp.add_argument("task", nargs="?", default="reacher_mass", help="task (default reacher_mass)")
     sp.add_argument("--seed", type=int, default=0, help="training seed (default 0)")
     settings(sp)
     sp.add_argument("--out", help="run directory (default runs/demo_TASK)")

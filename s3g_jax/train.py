@@ -510,7 +510,8 @@ def clear_trainer_cache() -> None:
 def _initial_state(trainer: methods.Trainer):
     """The fresh state, built by one compiled call (op-by-op it compiles hundreds of kernels)."""
     init = jax.jit(trainer.init_fn)
-    return init(jax.random.PRNGKey(trainer.seed))
+    # Committed like the step's outputs and restored checkpoints: one compiled step for all.
+    return mdgps.commit(init(jax.random.PRNGKey(trainer.seed)))
 
 
 def _needs_rl(method: str, config) -> bool:
