@@ -50,8 +50,10 @@ def quick_config(config):
                                num_demos=3, eval_rollouts=2)
 
 
-def run_task(task_name, seeds, methods, runs_dir, quick=False, progress=True):
+def run_task(task_name, seeds, methods, runs_dir, quick=False, progress=True, backend=None):
     config = experiments.get(task_name)
+    if backend is not None:
+        config = dataclasses.replace(config, backend=backend)
     if quick:
         config = quick_config(config)
     results = {m: [] for m in methods}
@@ -157,14 +159,16 @@ def plot_figure3(task_name, config, results, path):
     plt.close(fig)
 
 
-def main(tasks=None, seeds=3, out_dir="docs/results", methods=None, quick=False, runs_dir=None):
+def main(tasks=None, seeds=3, out_dir="docs/results", methods=None, quick=False, runs_dir=None, backend=None):
     tasks = tasks or list(experiments.TASKS)
     methods = tuple(methods or METHODS)
     seeds = list(range(seeds)) if isinstance(seeds, int) else list(seeds)
     runs_dir = runs_dir or os.path.join("runs", "table1_quick" if quick else "table1")
     t0 = time.perf_counter()
-    all_results = {t: run_task(t, seeds, methods, runs_dir, quick) for t in tasks}
-    write_outputs(all_results, out_dir, seeds, time.perf_counter() - t0)
+    all_results = {}
+    for t in tasks:  # the outputs are rewritten after every task, so a partial run leaves a partial table
+        all_results[t] = run_task(t, seeds, methods, runs_dir, quick, backend=backend)
+        write_outputs(all_results, out_dir, seeds, time.perf_counter() - t0)
 
 
 if __name__ == "__main__":
@@ -175,8 +179,9 @@ if __name__ == "__main__":
     p.add_argument("--out", default="docs/results")
     p.add_argument("--runs", default=None, help="run directories (default runs/table1)")
     p.add_argument("--quick", action="store_true")
+    p.add_argument("--backend", choices=("mjx", "native"), help="physics backend of every run")
     a = p.parse_args()
     from s3g_jax import cache
 
     cache.enable()
-    main(a.tasks, a.seeds, a.out, a.methods, a.quick, a.runs)
+    main(a.tasks, a.seeds, a.out, a.methods, a.quick, a.runs, a.backend)
