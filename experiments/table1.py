@@ -99,7 +99,7 @@ def write_outputs(all_results, out_dir, seeds, wall):
         "# Table 1: success over each task's test sweep",
         "",
         f"Mean ± standard deviation over {len(seeds)} training seeds ({', '.join(map(str, seeds))}); each policy "
-        "evaluated with noisy rollouts in every MDP of the test sweep (a superset of the labeled and unlabeled "
+        "evaluated (its mean) in every MDP of the test sweep (a superset of the labeled and unlabeled "
         "MDPs, paper 5.2); sample budgets as the paper's Table 2. The paper's numbers are beside ours.",
         "",
         *rows,
@@ -171,6 +171,38 @@ def main(tasks=None, seeds=3, out_dir="docs/results", methods=None, quick=False,
         write_outputs(all_results, out_dir, seeds, time.perf_counter() - t0)
 
 
+def merge(paths, out_dir):
+    """Join the table1.json files of separate runs (e.g. one task per machine call) into one table."""
+    summary, seeds, wall, machine = {}, None, 0.0, None
+    for p in paths:
+        with open(p) as f:
+            d = json.load(f)
+        summary.update(d["summary"])
+        seeds, machine = d["seeds"], d["machine"]
+        wall += d["wall_seconds"]
+    rows = ["| task | " + " | ".join(f"{NAMES[m]} (ours) | paper" for m in METHODS) + " |",
+            "|---|" + "---|---|" * len(METHODS)]
+    for task_name in experiments.TASKS:
+        if task_name not in summary:
+            continue
+        cells = []
+        for i, m in enumerate(METHODS):
+            r = summary[task_name].get(m)
+            cells += ["-" if r is None else f"{r['mean']:.0f} ± {r['std']:.0f}%", f"{PAPER[task_name][i]}%"]
+        rows.append(f"| {task_name} | " + " | ".join(cells) + " |")
+    text = ["# Table 1: success over each task's test sweep", "",
+            f"Mean ± standard deviation over {len(seeds)} training seeds ({', '.join(map(str, seeds))}); each "
+            "policy's mean evaluated in every MDP of the test sweep (a superset of the labeled and unlabeled MDPs, "
+            "paper 5.2); sample budgets as the paper's Table 2. The paper's numbers are beside ours.", "", *rows, "",
+            f"Wall time of the runs: {wall / 60:.1f} min on {machine}."]
+    os.makedirs(out_dir, exist_ok=True)
+    with open(os.path.join(out_dir, "table1.md"), "w") as f:
+        f.write("\n".join(text) + "\n")
+    with open(os.path.join(out_dir, "table1.json"), "w") as f:
+        json.dump({"seeds": seeds, "summary": summary, "wall_seconds": wall, "machine": machine}, f, indent=1)
+    print("\n".join(text))
+
+
 if __name__ == "__main__":
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--tasks", nargs="*")
@@ -180,7 +212,11 @@ if __name__ == "__main__":
     p.add_argument("--runs", default=None, help="run directories (default runs/table1)")
     p.add_argument("--quick", action="store_true")
     p.add_argument("--backend", choices=("mjx", "native"), help="physics backend of every run")
+    p.add_argument("--merge", nargs="*", help="join these table1.json files into --out instead of running")
     a = p.parse_args()
+    if a.merge:
+        merge(a.merge, a.out)
+        raise SystemExit(0)
     from s3g_jax import cache
 
     cache.enable()
