@@ -158,11 +158,14 @@ def timed(fn: Callable[..., Any], repeats: int = 3, min_total_s: float = 1.0, ma
 
 
 def timed_jit(jitted: Callable[..., Any], *args, repeats: int = 3, min_total_s: float = 1.0,
-              max_runs: int = 20, max_total_s: Optional[float] = None) -> Dict[str, Any]:
+              max_runs: int = 20, max_total_s: Optional[float] = None,
+              long_s: Optional[float] = None) -> Dict[str, Any]:
     """Ahead-of-time compile of ``jitted`` (a ``jax.jit`` function) on ``args``, then steady-state runs.
 
     Returns compile_s (trace + lower + compile), warmup_s (first run of the executable), run_s
-    (median of the timed runs), runs_s, and ``out`` (the warm-up's result, for chaining).
+    (median of the timed runs), runs_s, and ``out`` (the warm-up's result, for chaining). With
+    ``long_s``, a warm-up at least that long counts as a timed run and only one more run follows
+    (``warmup_counted``: True).
     """
     t0 = time.perf_counter()
     lowered = jitted.lower(*args)
@@ -171,9 +174,13 @@ def timed_jit(jitted: Callable[..., Any], *args, repeats: int = 3, min_total_s: 
     t2 = time.perf_counter()
     result = _block(compiled(*args))
     t3 = time.perf_counter()
-    runs = _repeat(lambda: compiled(*args), repeats, min_total_s, max_runs, max_total_s)
+    long = long_s is not None and t3 - t2 >= long_s
+    if long:
+        runs = [t3 - t2] + _repeat(lambda: compiled(*args), 1, 0.0, 1, None)
+    else:
+        runs = _repeat(lambda: compiled(*args), repeats, min_total_s, max_runs, max_total_s)
     out = summary(runs)
-    out.update(trace_s=t1 - t0, compile_s=t2 - t0, warmup_s=t3 - t2, out=result)
+    out.update(trace_s=t1 - t0, compile_s=t2 - t0, warmup_s=t3 - t2, warmup_counted=long, out=result)
     return out
 
 
@@ -282,6 +289,8 @@ def fmt_s(s: Optional[float]) -> str:
     """Seconds as a short string: '0.84 ms', '12.3 ms', '1.25 s', '85 s'."""
     if s is None or (isinstance(s, float) and not np.isfinite(s)):
         return "n/a"
+    if s < 0:
+        return "-" + fmt_s(-s)
     if s < 1e-3:
         return f"{s * 1e6:.0f} us"
     if s < 1e-2:

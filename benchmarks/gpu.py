@@ -7,10 +7,10 @@ Items, in order (each one skipped once the total budget or its section's share i
 result is written to DIR as soon as it exists, so a run stopped early keeps what it measured):
 
   env         MJX throughput, closed loop (``benchmarks.env_throughput``'s program), for reacher_mass
-              and cheetah_jump at N = 1024, 8192, 65536 MDPs, K = 20 control steps: control steps/s
-              and simulator steps/s;
+              and cheetah_jump at N = 65536, 1024, 8192 MDPs (in that order), K = 20 control steps:
+              control steps/s and simulator steps/s;
   iteration   reacher_mass S3G iteration (S3G + IOC configs: 10 samples, 5000 reward steps, 1000
-              S-step updates) with 16 and with 1024 unlabeled MDPs (densities interpolated in log
+              S-step updates) with 1024 and with 16 unlabeled MDPs (densities interpolated in log
               space over the unlabeled range). The reward update's archives have capacity
               iterations x M x N; refresh_log_q evaluates every (proposal slot, archive slot) pair,
               so at 1024 MDPs the full 15-iteration capacity needs far more memory than one GPU has:
@@ -22,8 +22,8 @@ result is written to DIR as soon as it exists, so a run stopped early keeps what
 
 Files in DIR (at most 8): summary.json (machine, every item, what was skipped and why),
 env_gpu.json, iteration_gpu.json, functions_gpu.json, stages_gpu.json. The summary is printed at
-the end. ``--smoke`` runs every item at tiny sizes (2 and 8 MDPs, short loops) to check the
-script, on any machine. A watchdog ends the process (writing what it has) at budget + 90 s.
+the end. ``--smoke`` runs every item at tiny sizes (4 MDPs for the environments, 2 and 4 for the iterations, short loops) to check the
+script, on any machine (with ``--backend native`` its iterations compile in seconds on a CPU). A watchdog ends the process (writing what it has) at budget + 90 s.
 """
 
 from __future__ import annotations
@@ -51,11 +51,11 @@ import experiments
 from benchmarks import common
 
 TASKS_ENV = ("reacher_mass", "cheetah_jump")
-FULL = dict(env_sizes=[1024, 8192, 65536], env_steps=20, iter_mdps=[16, 1024], func_mdps=1024, ioc_steps=None,
+FULL = dict(env_sizes=[65536, 1024, 8192], env_steps=20, iter_mdps=[1024, 16], func_mdps=1024, ioc_steps=None,
             policy_iterations=None, repeats=3, warmup=1)
-SMOKE = dict(env_sizes=[2, 8], env_steps=2, iter_mdps=[2, 4], func_mdps=4, ioc_steps=20, policy_iterations=20,
+SMOKE = dict(env_sizes=[4], env_steps=2, iter_mdps=[4, 2], func_mdps=4, ioc_steps=20, policy_iterations=20,
              repeats=1, warmup=1)
-SHARES = {"env": 0.30, "iteration": 0.45, "functions": 0.15, "stages": 0.10}  # of the total budget, cumulative caps
+SHARES = {"env": 0.30, "iteration": 0.50, "functions": 0.12, "stages": 0.08}  # of the total budget, cumulative caps
 
 
 class Run:
@@ -213,7 +213,7 @@ def iteration_section(run: Run, p, smoke, backend, budget, cap_s, keep: Dict[str
                   f"  (capacity {meta['capacity_iterations']}/{meta['config_iterations']} iterations, "
                   f"{meta['sample_capacity']} samples, {meta['proposal_capacity']} proposals)", flush=True)
 
-        guarded(run, f"iteration s3g M={M}", budget, cap_s, 45.0, one)
+        guarded(run, f"iteration s3g M={M}", budget, cap_s, 60.0, one)
 
 
 def functions_section(run: Run, p, budget, cap_s):
@@ -247,7 +247,7 @@ def stages_section(run: Run, p, budget, cap_s, keep):
     if not keep:
         run.skip("stages", "no S3G iteration state to start from")
         return
-    M = max(keep)
+    M = max(keep)  # the largest S3G run measured
     algo, st = keep[M]
 
     def one():
@@ -286,7 +286,7 @@ def markdown(doc: Dict[str, Any], files: Dict[str, List[Dict[str, Any]]]) -> str
                         + [""])
         out.append(f"MJX closed-loop throughput (K = {env[0]['K']} control steps per call):\n")
         out.append(common.md_table(["task", "rate"] + [f"N={n}" for n in sizes] + ["compile (max)"], rows))
-    it = files.get("iteration", [])
+    it = sorted(files.get("iteration", []), key=lambda r: r["M"])
     if it:
         rows = [[r["M"], r["N"], f"{r['capacity_iterations']} of {r['config_iterations']}", r["sample_capacity"],
                  r["proposal_capacity"], f"{r['compile_s']:.1f} s", common.fmt_s(r["run_s"]),

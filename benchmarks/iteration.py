@@ -1,7 +1,7 @@
 """One compiled MDGPS iteration and one compiled S3G iteration per task, and the share of each stage.
 
     python -m benchmarks.iteration [--tasks reacher_mass cheetah_jump ...|all] [--algos mdgps s3g]
-        [--backend mjx|native] [--repeats 3] [--no-stages] [--warmup 2]
+        [--backend mjx|native] [--repeats 3] [--stage-tasks reacher_mass ...|all|none] [--warmup 1]
         [--out benchmarks/results/iteration_cpu.json] [--no-readme]
 
 MDGPS: ``MDGPS(task, task.labeled(), experiments.get(task).rl)``, the RL run of the task.
@@ -15,11 +15,14 @@ passed the success test).
 
 Timing: ``compile_s`` = ahead-of-time lower + compile of the jitted iteration; then ``--warmup``
 iterations (untimed) bring the state to the steady state (the network samples, the dynamics
-prior is warm, the archives hold samples), and ``run_s`` is the median of at least --repeats
-iterations from that same state (more until they add up to 2 s, at most 10).
+prior is warm, the archives hold samples; the reward update's cost does not depend on how full
+they are), and ``run_s`` is the median of at least --repeats iterations from that same state (more
+until they add up to 2 s, at most 10; no new one once they add up to 60 s; an iteration whose
+warm-up took over 20 s is timed once).
 
-Stages (with --stages, the default), each jitted alone on the inputs the iteration would give
-it at that state, timed the same way:
+Stages (for the tasks in --stage-tasks, default reacher_mass, the task with iteration targets), each
+jitted alone on the inputs the iteration would give it at that state, timed the same way (for a
+stage whose first run takes over 5 s, the median of that run and one more):
 
   sample         MDGPS.sample: N rollouts in each of the M MDPs;
   gmm            dynamics prior update (EM, warm start);
@@ -82,14 +85,17 @@ def time_iteration(step: Callable, state, repeats: int, warmup: int) -> Dict[str
         t0 = time.perf_counter()
         state, metrics = jax.block_until_ready(compiled(state))
         warm.append(time.perf_counter() - t0)
-    runs = common._repeat(lambda: compiled(state), repeats, 2.0, 10, 60.0)
+    # an iteration over 20 s is timed once more (its warm-up ran from another state)
+    slow = warm[-1] >= 20.0
+    runs = common._repeat(lambda: compiled(state), 1 if slow else repeats, 2.0, 10, 30.0 if slow else 60.0)
     out = common.summary(runs)
     out.update(compile_s=compile_s, warmup_s=warm)
     return {"timing": out, "state": state, "compiled": compiled, "metrics": metrics}
 
 
 def stage(fn: Callable, *args, repeats: int) -> Dict[str, Any]:
-    return common.timed_jit(jax.jit(fn), *args, repeats=repeats, min_total_s=1.0, max_runs=10, max_total_s=30.0)
+    return common.timed_jit(jax.jit(fn), *args, repeats=repeats, min_total_s=1.0, max_runs=10, max_total_s=30.0,
+                            long_s=5.0)
 
 
 def mdgps_stages(algo: mdgps.MDGPS, pstate: mdgps.MDGPSState, cost_params, prev_cost_params,
@@ -171,6 +177,7 @@ def sizes_of(algo: mdgps.MDGPS) -> Dict[str, Any]:
 
 
 def run_task(task_name: str, args, log) -> List[Dict[str, Any]]:
+    do_stages = "all" in args.stage_tasks or task_name in args.stage_tasks
     conf = make_config(task_name, args.backend)
     task = envs.make(task_name)
     rows = []
@@ -184,7 +191,7 @@ def run_task(task_name: str, args, log) -> List[Dict[str, Any]]:
     row = {"task": task_name, "algo": "mdgps", "backend": args.backend, **sizes_of(algo_rl), "iteration": t}
     log(f"  {task_name:<14} mdgps {algo_rl.M}x{algo_rl.config.num_samples}x{task.T}  compile {t['compile_s']:6.1f} s"
         f"  iteration {common.fmt_s(t['run_s'])}")
-    if args.stages:
+    if do_stages:
         row["stages"] = mdgps_stages(algo_rl, rl_state, None, None, args.repeats, log)
     finish_row(row)
     rows.append(row)
@@ -202,7 +209,7 @@ def run_task(task_name: str, args, log) -> List[Dict[str, Any]]:
         log(f"  {task_name:<14} s3g   {inner.M}x{inner.config.num_samples}x{task.T}  compile {t['compile_s']:6.1f} s"
             f"  iteration {common.fmt_s(t['run_s'])}  (reward steps {algo.ioc_config.iterations}, archive "
             f"{algo.sample_capacity}, proposals {algo.proposal_capacity})")
-        if args.stages:
+        if do_stages:
             stages: Dict[str, Any] = {}
 
             def rec(name, tt):
@@ -284,8 +291,9 @@ def main(argv=None):
     common.add_common_args(ap, None, DEFAULT_TASKS)
     ap.add_argument("--algos", nargs="+", default=["mdgps", "s3g"], choices=["mdgps", "s3g"])
     ap.add_argument("--backend", default="mjx", choices=rollout.BACKENDS)
-    ap.add_argument("--warmup", type=int, default=2, help="untimed iterations before timing")
-    ap.add_argument("--no-stages", dest="stages", action="store_false", help="time the whole iteration only")
+    ap.add_argument("--warmup", type=int, default=1, help="untimed iterations before timing")
+    ap.add_argument("--stage-tasks", nargs="*", default=["reacher_mass"],
+                    help="tasks whose stages are timed too ('all', or none)")
     args = ap.parse_args(argv)
     args.out = args.out or default_out(args.backend)
     info = common.machine_info()

@@ -1,7 +1,7 @@
 """Iteration time against the number of MDPs, and against the number of seeds batched with vmap (reacher_mass).
 
     python -m benchmarks.scaling [--algo mdgps|s3g] [--mdps 1 4 16 64] [--seeds 1 2 4]
-        [--backend mjx|native] [--ioc-steps N] [--repeats 2] [--warmup 1]
+        [--backend native|mjx] [--ioc-steps N] [--repeats 2] [--warmup 1] [--budget 480]
         [--out benchmarks/results/scaling_cpu.json] [--no-readme]
 
 MDPs: one compiled iteration with M conditions (reacher_mass densities interpolated in log space over
@@ -11,11 +11,19 @@ reward learning); ``--algo s3g``: the full S3G iteration (the reward update's ar
 iterations x M x N samples, demos from the labeled MDPs; ``--ioc-steps`` overrides the reward steps).
 
 Seeds: ``jax.jit(jax.vmap(iteration))`` over S training states (different keys) at the task's own
-unlabeled MDPs (M = 6), against S = 1.
+unlabeled MDPs (M = 6), against S = 1; S = 0 is the plain (not vmapped) iteration, to show what
+vmap itself costs (a ``lax.cond`` on a batched predicate becomes a select that runs both branches).
+
+The rollouts use the native backend by default: on a CPU the MJX rollout alone takes about a minute
+to compile for every new batch shape and steps large batches about 10x slower than native MuJoCo
+(``env_throughput``), which would hide the algorithm's own scaling; ``--backend mjx`` measures it
+with MJX (the GPU setting, see ``benchmarks.gpu``).
 
 Timing as in ``benchmarks.iteration``: ahead-of-time compile, ``--warmup`` iterations, then the
-median of at least ``--repeats`` iterations from the same steady state. On a 2-core CPU the
-defaults take about 9 minutes (most of it compilation: each M and S is a new program).
+median of at least ``--repeats`` iterations from the same steady state. The seeds sweep runs first,
+then the MDP sweep in the given order; a size not started within ``--budget`` seconds is skipped
+(recorded). On a 2-core CPU the defaults take about 9 minutes, most of it compilation (each M and
+S is a new program).
 """
 
 from __future__ import annotations
@@ -64,12 +72,16 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--algo", default="mdgps", choices=["mdgps", "s3g"])
     ap.add_argument("--mdps", nargs="*", type=int, default=[1, 4, 16, 64])
-    ap.add_argument("--seeds", nargs="*", type=int, default=[1, 2, 4])
-    ap.add_argument("--backend", default="mjx", choices=rollout.BACKENDS)
+    ap.add_argument("--seeds", nargs="*", type=int, default=[0, 1, 2, 4],
+                    help="seeds batched by vmap; 0: one seed without vmap")
+    ap.add_argument("--backend", default="native", choices=rollout.BACKENDS,
+                    help="physics of the rollouts (default native: on a CPU it compiles in seconds and steps "
+                         "large batches about 10x faster than MJX)")
     ap.add_argument("--ioc-steps", type=int, default=None, help="S3G reward steps per iteration (default: config)")
     ap.add_argument("--repeats", type=int, default=2)
     ap.add_argument("--warmup", type=int, default=1)
-    ap.add_argument("--budget", type=float, default=0, help="seconds; skip the remaining sizes once spent (0: none)")
+    ap.add_argument("--budget", type=float, default=480.0,
+                    help="seconds; sizes not started once it is spent are skipped (0: no limit)")
     ap.add_argument("--out", default=DEFAULT_OUT)
     ap.add_argument("--no-readme", action="store_true")
     args = ap.parse_args(argv)
@@ -79,6 +91,22 @@ def main(argv=None):
     t0 = time.perf_counter()
     results: List[Dict[str, Any]] = []
     skipped: List[str] = []
+    for S in args.seeds:
+        if budget.over():
+            skipped.append(f"seeds={S}")
+            continue
+        algo, init_fn, conf = build(args.algo, 0, args.backend, args.ioc_steps)
+        if S == 0:  # one seed, no vmap: the plain compiled iteration
+            res = time_iteration(algo.iteration, init_fn(jax.random.PRNGKey(100)), args.repeats, args.warmup)
+        else:
+            step = jax.jit(jax.vmap(algo._iteration))
+            res = time_iteration(step, stack_states(init_fn, S), args.repeats, args.warmup)
+        t = res["timing"]
+        inner = algo.algo if hasattr(algo, "algo") else algo
+        results.append({"sweep": "seeds", "algo": args.algo, "M": inner.M, "N": inner.config.num_samples,
+                        "seeds": S, "vmapped": S > 0, **t, "per_seed_s": t["run_s"] / max(S, 1)})
+        print(f"  seeds S={S:<3} M={inner.M}  compile {t['compile_s']:6.1f} s  iteration {common.fmt_s(t['run_s']):>9}"
+              f"  per seed {common.fmt_s(t['run_s'] / max(S, 1))}", flush=True)
     for M in args.mdps:
         if budget.over():
             skipped.append(f"M={M}")
@@ -91,19 +119,6 @@ def main(argv=None):
                         "per_mdp_s": t["run_s"] / M})
         print(f"  mdps  M={M:<5} N={N}  compile {t['compile_s']:6.1f} s  iteration {common.fmt_s(t['run_s']):>9}"
               f"  per MDP {common.fmt_s(t['run_s'] / M)}", flush=True)
-    for S in args.seeds:
-        if budget.over():
-            skipped.append(f"seeds={S}")
-            continue
-        algo, init_fn, conf = build(args.algo, 0, args.backend, args.ioc_steps)
-        step = jax.jit(jax.vmap(algo._iteration))
-        res = time_iteration(step, stack_states(init_fn, S), args.repeats, args.warmup)
-        t = res["timing"]
-        inner = algo.algo if hasattr(algo, "algo") else algo
-        results.append({"sweep": "seeds", "algo": args.algo, "M": inner.M, "N": inner.config.num_samples,
-                        "seeds": S, **t, "per_seed_s": t["run_s"] / S})
-        print(f"  seeds S={S:<3} M={inner.M}  compile {t['compile_s']:6.1f} s  iteration {common.fmt_s(t['run_s']):>9}"
-              f"  per seed {common.fmt_s(t['run_s'] / S)}", flush=True)
     doc = {
         "benchmark": "scaling",
         "task": TASK,
@@ -136,10 +151,12 @@ def markdown(doc: Dict[str, Any]) -> str:
         out.append(common.md_table(["M", "N", "compile", "iteration", "per MDP", "cost ratio"], md and rows))
     sd = [r for r in doc["results"] if r["sweep"] == "seeds"]
     if sd:
-        base = sd[0]
-        rows = [[r["seeds"], r["M"], f"{r['compile_s']:.1f} s", common.fmt_s(r["run_s"]), common.fmt_s(r["per_seed_s"]),
-                 f"{(r['run_s'] / base['run_s']) / (r['seeds'] / base['seeds']):.2f}"] for r in sd]
-        out.append(f"\n{doc['task']} {s['algo']} iteration with S seeds batched by vmap (cost ratio as above):\n")
+        base = next((r for r in sd if r["seeds"] >= 1), sd[0])
+        rows = [["1, no vmap" if r["seeds"] == 0 else r["seeds"], r["M"], f"{r['compile_s']:.1f} s",
+                 common.fmt_s(r["run_s"]), common.fmt_s(r["per_seed_s"]),
+                 f"{(r['run_s'] / base['run_s']) / (max(r['seeds'], 1) / max(base['seeds'], 1)):.2f}"] for r in sd]
+        out.append(f"\n{doc['task']} {s['algo']} iteration with S seeds batched by vmap (cost ratio against S = 1 "
+                   "vmapped):\n")
         out.append(common.md_table(["seeds", "M", "compile", "iteration", "per seed", "cost ratio"], rows))
     if doc.get("skipped"):
         out.append("\nSkipped (time budget): " + ", ".join(doc["skipped"]))

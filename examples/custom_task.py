@@ -31,7 +31,7 @@ XML = f"""
   <worldbody>
     <light pos="0 0 3" dir="0 0 -1"/>
     <camera name="top" pos="0.3 0.15 1.6" xyaxes="1 0 0 0 1 0" fovy="45"/>
-    <geom name="floor" type="plane" pos="0 0 -0.05" size="1 1 0.1" rgba="0.15 0.15 0.15 1"/>
+    <geom name="floor" type="plane" pos="0 0 -0.05" size="2 2 0.1" rgba="0.15 0.15 0.15 1"/>
     <geom name="goal" type="sphere" pos="{GOAL[0]} {GOAL[1]} 0" size="0.04" rgba="0.2 0.9 0.2 1"/>
     <body name="mass">
       <joint name="x" type="slide" axis="1 0 0" damping="1"/>
@@ -64,8 +64,8 @@ def cost(x, u, t):
     return 10.0 * jnp.sum((x[:2] - goal) ** 2) + 1e-2 * jnp.sum(u**2)
 
 
-def success(x):  # x [T, dX]: within 5 cm of the goal at some step
-    return jnp.min(jnp.linalg.norm(x[:, :2] - jnp.asarray(GOAL, x.dtype), axis=-1)) <= 0.05
+def success(x):  # x [T, dX]: within 10 cm of the goal at some step
+    return jnp.min(jnp.linalg.norm(x[:, :2] - jnp.asarray(GOAL, x.dtype), axis=-1)) <= 0.1
 
 
 def make_point_damping() -> Task:
@@ -92,7 +92,7 @@ def make_point_damping() -> Task:
     )
 
 
-POLICY = MDGPSConfig(mode="mdgps", iterations=8, num_samples=5, dyn_max_samples=10, hidden=(32, 32),
+POLICY = MDGPSConfig(mode="mdgps", iterations=8, num_samples=5, kl_step=2.0, dyn_max_samples=10, hidden=(32, 32),
                      policy_iterations=300, init="lqr", init_gains=1.0, init_var=0.5)
 CONFIG = ExperimentConfig(
     task="point_damping",

@@ -197,15 +197,37 @@ def cmd_run(args):
     if args.resume and args.overwrite:
         raise UsageError("--resume and --overwrite exclude each other")
     out = args.out or os.path.join("runs", f"{args.task}_{args.method}_seed{args.seed}")
+    rl_result = None
+    if args.rl_from:
+        rl_result = _rl_from(args.rl_from, args.task, args.method, config)
     result = train.train(args.task, args.method, config, args.seed, out, resume=args.resume,
                          progress=not args.quiet, tensorboard=args.tensorboard, stop_after=args.stop_after,
-                         overwrite=args.overwrite)
+                         overwrite=args.overwrite, rl_result=rl_result)
     done = getattr(result, "iterations_done", result.trainer.iterations)
     if done < result.trainer.iterations:
         print(f"stopped after {done} of {result.trainer.iterations} iterations; continue with --resume")
     elif os.path.exists(os.path.join(out, "eval.json")):
         print(format_eval(out))
     print(f"run directory: {out}")
+    return result
+
+
+def _rl_from(run_dir, task, method, config):
+    """The finished RL run in ``run_dir``, for a method that starts from the RL policy."""
+    from s3g_jax import train
+
+    if not train._needs_rl(method, config):
+        raise UsageError(f"--rl-from: method {method!r} does not start from the RL policy")
+    meta = train.read_run_meta(run_dir)
+    if meta["method"] != "rl" or meta["task"] != task:
+        raise UsageError(f"--rl-from {run_dir}: that is a {meta['task']}/{meta['method']} run, not {task}/rl")
+    if meta["config"].get("rl") != train.config_to_dict(config)["rl"]:
+        raise UsageError(f"--rl-from {run_dir}: its RL settings differ from this run's "
+                         f"({'; '.join(train.config_diff(meta['config']['rl'], train.config_to_dict(config)['rl'])[:4])})")
+    result = train.load_run(run_dir)
+    if result.iterations_done < result.trainer.iterations:
+        raise UsageError(f"--rl-from {run_dir}: the RL run is not finished ({result.iterations_done} of "
+                         f"{result.trainer.iterations} iterations); finish it with s3g run --resume")
     return result
 
 
@@ -387,6 +409,8 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--resume", action="store_true", help="continue from the last checkpoint in --out")
     sp.add_argument("--overwrite", action="store_true", help="start afresh, deleting an earlier run in --out")
     sp.add_argument("--stop-after", type=int, metavar="K", help="stop after K iterations (continue with --resume)")
+    sp.add_argument("--rl-from", metavar="DIR", help="regression, s3g (and an oracle started from RL): start from "
+                                                 "the finished RL run in DIR instead of training one in OUT/rl")
     sp.add_argument("--tensorboard", action="store_true", help="also write TensorBoard event files (OUT/tensorboard)")
     sp.add_argument("--quiet", action="store_true", help="no progress line")
     sp.set_defaults(func=cmd_run)

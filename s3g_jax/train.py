@@ -389,13 +389,14 @@ class _Checkpoints:
             if _file_digest(p) != digest:
                 raise CheckpointError(f"file {rel} differs from what was written")
 
-    def restore_latest(self, abstract, warn=sys.stderr):
+    def restore_latest(self, abstract, warn=None):
         """(step, state) of the newest intact checkpoint.
 
         ``abstract``: the state's structure with ``jax.ShapeDtypeStruct`` leaves. A partial
         or corrupt checkpoint is reported on ``warn`` and skipped; it and every newer step
         directory are removed, so training continues from the restored step.
         """
+        warn = warn or sys.stderr
         steps = self.steps()
         if not steps:
             raise CheckpointError(f"no checkpoint in {self.directory}")

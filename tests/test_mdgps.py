@@ -1,0 +1,191 @@
+"""MDGPS: the compiled iteration vs its steps, trajectory-only mode, vmap over seeds,
+a real learning signal, config validation.
+
+The reacher_mass runs share ONE config (the real RL config with a short S-step), so the
+compiled iteration is shared by every test here and by test_s3g / test_methods (same
+program, persistent compile cache).
+"""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import experiments
+import s3g_jax.envs as envs
+from s3g_jax.algo import mdgps
+from s3g_jax.control import lqg
+
+# The real RL config of reacher_mass with a short S-step (same values in test_s3g, test_methods).
+RL_CFG = dataclasses.replace(experiments.get("reacher_mass").rl, policy_iterations=20)
+OBSTACLE_CFG = dataclasses.replace(experiments.get("obstacle").rl, num_samples=3, dyn_em_iters=5)
+LEARN_ITERS = 5
+
+
+def leaf_paths(tree):
+    return [(jax.tree_util.keystr(p), np.asarray(v)) for p, v in jax.tree_util.tree_flatten_with_path(tree)[0]]
+
+
+# Leaves that are differences of large cancelling terms get a looser relative tolerance: the
+# quadratic model's constant (value - y.g + 0.5 y.Hy, summed over the state) and the fitted
+# dynamics noise (Sigma_x'x' - F Sigma F^T).
+ILL_CONDITIONED = (".prev.cost.c0", ".prev.dynamics.cov")
+
+
+def assert_trees_close(got, want, rtol=1e-4, what="", skip=()):
+    """Every leaf equal up to float32 rounding: |got - want| <= rtol * max|want| (+ tiny),
+    10x looser for ILL_CONDITIONED leaves; integer and boolean leaves exactly."""
+    g, w = leaf_paths(got), leaf_paths(want)
+    assert [p for p, _ in g] == [p for p, _ in w], what
+    for (path, a), (_, b) in zip(g, w):
+        if any(path.startswith(s) for s in skip):
+            continue
+        assert a.shape == b.shape, f"{what}{path}: shape {a.shape} vs {b.shape}"
+        if not np.issubdtype(b.dtype, np.floating):
+            np.testing.assert_array_equal(a, b, err_msg=f"{what}{path}")
+            continue
+        scale = float(np.max(np.abs(b))) if b.size else 0.0
+        tol = rtol * (10.0 if path in ILL_CONDITIONED else 1.0)
+        np.testing.assert_allclose(a, b, rtol=0, atol=tol * scale + 1e-6, err_msg=f"{what}{path}")
+
+
+def assert_networks_close(algo, got, want, rtol, what=""):
+    """The two states' networks give the same actions on the states they were trained on.
+
+    The raw weights are not compared: the weights on the observation's constant entries (the
+    target) see only rounding noise, which Adam's normalised steps turn into visible drift
+    that never reaches the actions."""
+    x = np.asarray(want.dyn_prior.buffer_x)[np.asarray(want.dyn_prior.buffer_weight) > 0]
+    obs = jnp.asarray(x.reshape(-1, x.shape[-1]))
+    act = lambda s: np.asarray(jax.vmap(algo.apply_fn, in_axes=(None, 0))(s.policy, obs))
+    a, b = act(got), act(want)
+    np.testing.assert_allclose(a, b, rtol=0, atol=rtol * np.max(np.abs(b)) + 1e-6, err_msg=f"{what}actions")
+    np.testing.assert_allclose(np.asarray(got.policy_var), np.asarray(want.policy_var), rtol=rtol)
+
+
+def stack(*trees):
+    return jax.tree.map(lambda *a: jnp.stack(a), *trees)
+
+
+@pytest.fixture(scope="module")
+def task():
+    return envs.make("reacher_mass")
+
+
+@pytest.fixture(scope="module")
+def rl(task):
+    """The algorithm and a short run from seed 0: states[i] before iteration i, metrics[i] of it."""
+    algo = mdgps.MDGPS(task, task.labeled(), RL_CFG)
+    states, metrics = [algo.init(jax.random.PRNGKey(0))], []
+    for _ in range(LEARN_ITERS):
+        s, m = algo.iteration(states[-1])
+        states.append(s)
+        metrics.append(jax.device_get(m))
+    return algo, states, metrics
+
+
+def test_iteration_equals_its_steps(rl):
+    """iteration (one jit) == sample then update, each compiled on its own, from the same
+    state: the first iteration (controllers sample, fresh prior) and the second (the network
+    samples, warm prior, step-size rule)."""
+    algo, states, metrics = rl
+    sample, update = jax.jit(algo.sample), jax.jit(algo.update)
+    for i in (0, 1):
+        mid, traj = sample(states[i])
+        assert traj.x.shape == (algo.M, RL_CFG.num_samples, algo.task.T, algo.task.dX)
+        assert traj.cost is not None  # labeled MDPs
+        new, m = update(mid, traj)
+        assert_trees_close(new, states[i + 1], what=f"iteration {i} state ")
+        assert_trees_close(m, metrics[i], what=f"iteration {i} metrics ")
+        assert int(new.itr) == i + 1
+        # the key moves on: the next iteration does not repeat this one's noise
+        assert not np.array_equal(np.asarray(new.key), np.asarray(states[i].key))
+
+
+def test_true_cost_decreases(rl):
+    """A real learning signal: the network after 4 iterations is far cheaper than the
+    initial controllers, and reaches the target more often."""
+    _, states, metrics = rl
+    costs = [float(m["true_cost"]) for m in metrics]
+    assert all(np.isfinite(costs)) and all(bool(m["finite"]) for m in metrics)
+    assert costs[4] < 0.6 * costs[0], costs
+    assert np.mean(metrics[4]["success"]) > np.mean(metrics[0]["success"]), costs
+    for m in metrics:
+        assert np.all((m["step_mult"] >= RL_CFG.min_step_mult - 1e-6) & (m["step_mult"] <= RL_CFG.max_step_mult + 1e-6))
+
+
+def test_vmap_over_seeds_equals_separate_runs(rl):
+    """The training state is one pytree: vmapping the iteration over two seeds gives the two runs."""
+    algo, states, ms = rl
+    other, other_m = [algo.init(jax.random.PRNGKey(1))], []
+    for _ in range(2):
+        s, m = algo.iteration(other[-1])
+        other.append(s)
+        other_m.append(m)
+    batched = jax.jit(jax.vmap(algo.iteration))
+    for i in (0, 1):
+        out, m = batched(stack(states[i], other[i]))
+        for j, want in enumerate((states[i + 1], other[i + 1])):
+            got = jax.tree.map(lambda a: a[j], out)
+            what = f"seed {j} iteration {i} "
+            assert_trees_close(got, want, rtol=3e-3, what=what, skip=(".policy", ".opt_state"))
+            assert_networks_close(algo, got, want, rtol=3e-3, what=what)
+            np.testing.assert_array_equal(np.asarray(got.opt_state[0].count), np.asarray(want.opt_state[0].count))
+            assert_trees_close(jax.tree.map(lambda a: a[j], m), ms[i] if j == 0 else other_m[i],
+                               rtol=3e-3, what=what + "metrics ")
+    # the two seeds really differ
+    assert not np.allclose(np.asarray(states[2].traj.k), np.asarray(other[2].traj.k))
+
+
+def test_traj_opt_mode_obstacle():
+    """Trajectory-only mode: no network, the controllers are the policy, KL to the previous
+    controller within 10% of the bound when the dual search converged, step multiplier
+    within its limits."""
+    task = envs.make("obstacle")
+    cfg = OBSTACLE_CFG
+    algo = mdgps.MDGPS(task, task.labeled(), cfg)
+    assert not algo.uses_net
+    state = algo.init(jax.random.PRNGKey(0))
+    assert state.policy is None
+    converged_any = False
+    kl_of = jax.jit(jax.vmap(lambda dyn, pol, ref: lqg.kl(*lqg.forward(dyn, pol), pol, ref)))
+    for i in range(3):
+        new, m = algo.iteration(state)
+        m = jax.device_get(m)
+        assert bool(m["finite"]) and np.isfinite(m["true_cost"])
+        mult = np.asarray(m["step_mult"])
+        assert np.all((mult >= cfg.min_step_mult * (1 - 1e-6)) & (mult <= cfg.max_step_mult * (1 + 1e-6))), mult
+        np.testing.assert_allclose(m["kl_bound"], task.T * cfg.kl_step * mult, rtol=1e-5)
+        conv = np.asarray(m["cstep_converged"])
+        kl, bound = np.asarray(m["kl"]), np.asarray(m["kl_bound"])
+        assert np.all(np.abs(kl - bound)[conv] <= 0.1 * bound[conv] + 1e-6), (kl, bound, conv)
+        assert np.all(kl <= 1.1 * bound + 1e-6), (kl, bound)
+        converged_any |= bool(conv.any())
+        # The KL recomputed from the state: new controller vs the previous one (the
+        # reference in this mode) under the dynamics fitted this iteration.
+        np.testing.assert_allclose(np.asarray(kl_of(new.prev.dynamics, new.traj, state.traj)), kl, rtol=1e-3)
+        assert algo.final_policy(new) is new.traj
+        assert new.traj.K.shape == (algo.M, task.T, task.dU, task.dX)
+        state = new
+    assert converged_any
+    # the controllers changed
+    assert not np.allclose(np.asarray(state.traj.k), np.asarray(algo.init(jax.random.PRNGKey(0)).traj.k))
+
+
+@pytest.mark.parametrize("field, value", [("kl_step", -1.0), ("num_samples", 0), ("mode", "gps"),
+                                          ("min_step_mult", 5.0), ("init", "zero")])
+def test_validate_names_the_field(task, field, value):
+    bad = dataclasses.replace(RL_CFG, **{field: value})
+    with pytest.raises(ValueError, match=f"'{field}'"):
+        bad.validate()
+    with pytest.raises(ValueError, match=f"'{field}'"):
+        mdgps.MDGPS(task, task.labeled(), bad)
+
+
+def test_validate_accepts_the_experiment_configs():
+    for name in experiments.TASKS:
+        cfg = experiments.get(name)
+        assert cfg.validate() is cfg
+        assert RL_CFG.validate() is RL_CFG

@@ -1,0 +1,105 @@
+"""methods.run end to end on a tiny reacher_mass config: rl and s3g, errors, seeds.
+
+The parts' configs match test_mdgps and test_s3g, so the compiled iterations are shared
+(persistent compile cache).
+"""
+
+import dataclasses
+
+import jax
+import numpy as np
+import pytest
+
+import experiments
+import s3g_jax.envs as envs
+from s3g_jax import evaluate
+from s3g_jax.algo import methods, s3g
+from s3g_jax.types import NetworkPolicy
+
+BASE = experiments.get("reacher_mass")
+EXP = dataclasses.replace(
+    BASE,
+    rl=dataclasses.replace(BASE.rl, iterations=3, policy_iterations=20),
+    s3g=dataclasses.replace(BASE.s3g, iterations=2, num_samples=3, policy_iterations=20),
+    ioc=dataclasses.replace(BASE.ioc, iterations=20),
+    num_demos=3,
+)
+TASK = "reacher_mass"
+
+
+def leaves(tree):
+    return [np.asarray(a) for a in jax.tree.leaves(tree)]
+
+
+@pytest.fixture(scope="module")
+def task():
+    return envs.make(TASK)
+
+
+@pytest.fixture(scope="module")
+def rl0():
+    return methods.run(TASK, "rl", EXP, seed=0)
+
+
+@pytest.fixture(scope="module")
+def s3g0():
+    # trains its own RL policy first (seed 0), then S3G
+    return methods.run(TASK, "s3g", EXP, seed=0)
+
+
+@pytest.fixture(scope="module")
+def scorer(task):
+    return jax.jit(lambda p, pol, k: evaluate.success_rate(task, p, pol, k, 2))
+
+
+def test_rl_end_to_end(task, rl0, scorer):
+    assert len(rl0.history) == EXP.rl.iterations
+    assert all(bool(h["finite"]) for h in rl0.history)
+    assert int(rl0.state.itr) == EXP.rl.iterations
+    assert isinstance(rl0.policy, NetworkPolicy)
+    rate = np.asarray(scorer(task.unlabeled(), rl0.policy, jax.random.PRNGKey(0)))
+    M = task.unlabeled()["density"].shape[0]
+    assert rate.shape == (M,) and np.all((rate >= 0) & (rate <= 1))
+    # it learned something in its own (labeled) MDPs
+    assert rl0.history[-1]["true_cost"] < rl0.history[0]["true_cost"]
+
+
+def test_s3g_end_to_end(task, s3g0, scorer):
+    assert isinstance(s3g0.trainer.algo, s3g.S3G)
+    assert isinstance(s3g0.state, s3g.S3GState)
+    assert len(s3g0.history) == EXP.s3g.iterations
+    for h in s3g0.history:
+        assert bool(h["finite"]) and "true_cost" not in h and "ioc_loss" in h
+    M = task.unlabeled()["density"].shape[0]
+    assert int(s3g0.state.samples.count) == EXP.s3g.iterations * M * EXP.s3g.num_samples
+    assert isinstance(s3g0.policy, NetworkPolicy)
+    rate = np.asarray(scorer(task.unlabeled(), s3g0.policy, jax.random.PRNGKey(0)))
+    assert rate.shape == (M,) and np.all((rate >= 0) & (rate <= 1))
+    # the S3G run was given the RL run it trained first
+    assert s3g0.trainer.rl is not None and s3g0.trainer.rl.method == "rl"
+
+
+def test_unknown_method_lists_the_methods():
+    with pytest.raises(ValueError) as err:
+        methods.run(TASK, "reinforce", EXP)
+    msg = str(err.value)
+    assert "reinforce" in msg
+    for m in methods.METHODS:
+        assert m in msg
+    with pytest.raises(ValueError, match="reinforce"):
+        methods.build(TASK, "reinforce", EXP)
+
+
+def test_seeds(rl0, s3g0):
+    """Same seed: identical runs (the S3G run trained its own seed-0 RL policy); another seed
+    gives another run."""
+    again = s3g0.trainer.rl
+    for a, b in zip(leaves(rl0.state), leaves(again.state)):
+        np.testing.assert_array_equal(a, b)
+    for ha, hb in zip(rl0.history, again.history):
+        np.testing.assert_array_equal(ha["true_cost"], hb["true_cost"])
+    rl1 = methods.run(TASK, "rl", EXP, seed=1)
+    assert not np.allclose(np.asarray(rl1.state.traj.k), np.asarray(rl0.state.traj.k))
+    assert rl1.history[0]["true_cost"] != rl0.history[0]["true_cost"]
+    p0, p1 = jax.tree.leaves(rl0.state.policy), jax.tree.leaves(rl1.state.policy)
+    assert any(not np.allclose(np.asarray(a), np.asarray(b)) for a, b in zip(p0, p1))
