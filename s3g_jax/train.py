@@ -695,7 +695,8 @@ def plot_learning_curve(history: list, path: str, title: str) -> None:
     ax[0].plot(it, [r.get(key, np.nan) for r in history], "o-")
     ax[0].set_xlabel("iteration")
     ax[0].set_ylabel("true cost of the samples" if key == "true_cost" else "optimised cost of the samples")
-    ax[0].set_yscale("symlog")
+    values = [r[key] for r in history]
+    ax[0].set_yscale("log" if values and min(values) > 0 else "symlog")
     ax[1].plot(it, [r["success_train"] for r in history], "o-")
     ax[1].set_xlabel("iteration")
     ax[1].set_ylabel("success of the training samples")
