@@ -265,6 +265,11 @@ def cmd_render(args):
     from s3g_jax import train, video
 
     _check_positive("--rollouts", args.rollouts)
+    if args.output:
+        try:
+            video.check_writer(args.output)
+        except video.RenderError as e:
+            raise UsageError(f"--output {e}") from None
     result = train.load_run(args.dir)
     task = result.task
     M = int(next(iter(task._split(args.split).values())).shape[0])
@@ -277,12 +282,9 @@ def cmd_render(args):
         paths = video.save_observation_images(task, out_dir, split=args.split)
         print(f"wrote {len(paths)} camera images (t = 0, one per MDP) to {out_dir}")
     out = args.output or os.path.join(args.dir, f"rollout_{args.split}_mdp{args.mdp}.gif")
-    if os.path.splitext(out)[1].lower() not in (".gif", ".mp4"):
-        raise UsageError(f"--output {out}: the file must end in .gif or .mp4")
     try:
         info = video.render_rollouts(task, result.policy, out, split=args.split, mdp=args.mdp, seed=args.seed,
                                      num_rollouts=args.rollouts, noise=not args.mean,
-                                     backend=result.trainer.config.part(result.method).backend,
                                      width=args.width, height=args.height)
     except video.RenderError as e:
         raise UsageError(str(e)) from None
@@ -484,8 +486,14 @@ def _headless_gl() -> None:
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     _headless_gl()
-    with contextlib.redirect_stdout(io.StringIO()):  # mjx reports its optional GPU backend on stdout
-        import mujoco.mjx  # noqa: F401
+    try:
+        with contextlib.redirect_stdout(io.StringIO()):  # mjx reports its optional GPU backend on stdout
+            import mujoco.mjx  # noqa: F401
+    except Exception as e:  # e.g. MUJOCO_GL names a backend whose system library is missing
+        print(f"s3g: error: importing mujoco failed (MUJOCO_GL={os.environ.get('MUJOCO_GL', '')!r}): "
+              f"{type(e).__name__}: {e}; unset MUJOCO_GL or install its library (docs/usage.md, s3g render)",
+              file=sys.stderr)
+        return EXIT_USAGE
 
     import jax
 
@@ -503,6 +511,9 @@ def main(argv=None) -> int:
     except methods.TrainingDiverged as e:
         print(f"s3g: error: {e}", file=sys.stderr)
         return EXIT_DIVERGED
+    except getattr(methods, "NoDemonstrations", ()) as e:  # the RL policy never succeeded
+        print(f"s3g: error: {e}", file=sys.stderr)
+        return EXIT_USAGE
     except KeyboardInterrupt:
         print("s3g: interrupted (continue with --resume)", file=sys.stderr)
         return EXIT_INTERRUPTED

@@ -79,15 +79,14 @@ def ensure_gl() -> None:
     requested = os.environ.get("MUJOCO_GL", "").lower().strip()
     headless = sys.platform.startswith("linux") and not os.environ.get("DISPLAY") \
         and not os.environ.get("WAYLAND_DISPLAY")
-    if at_import in ("egl", "osmesa") or not headless:
-        current = getattr(gl, "GLContext", None)
-        if current is not None and _try_context(current):
-            _GL_READY = True
-            return
-        raise RenderError(f"{_GL_HELP} (MUJOCO_GL={at_import or '(unset)'} does not work here)")
-    # mujoco was imported without a headless backend: swap one in.
-    candidates = [requested] if requested in ("egl", "osmesa") else ["egl", "osmesa"]
-    errors = []
+    current = getattr(gl, "GLContext", None)
+    if (at_import in ("egl", "osmesa") or not headless) and current is not None and _try_context(current):
+        _GL_READY = True
+        return
+    # mujoco was imported without a working headless backend: swap one in.
+    candidates = [requested] if requested in ("egl", "osmesa") else []
+    candidates += [c for c in ("egl", "osmesa") if c not in candidates and c != at_import]
+    errors = [f"MUJOCO_GL={at_import or '(unset)'}: no context"] if current is not None else []
     for name in candidates:
         try:
             if name == "egl":
@@ -180,22 +179,29 @@ def _sample(task, params_one, policy, key, n, noise, backend, smooth_noise):
 
 
 # ---------------------------------------------------------------------- videos
+def check_writer(path: str) -> str:
+    """The video format of ``path`` (".gif" or ".mp4"), if it can be written here."""
+    ext = os.path.splitext(path)[1].lower()
+    if ext not in (".gif", ".mp4"):
+        raise RenderError(f"{path}: the file must end in .gif or .mp4")
+    if ext == ".mp4":
+        import importlib.util
+
+        if importlib.util.find_spec("imageio_ffmpeg") is None:
+            raise RenderError("writing MP4 needs the imageio-ffmpeg package (pip install imageio-ffmpeg); "
+                              "or write a .gif")
+    return ext
+
+
 def _write(path: str, frames: list, fps: float) -> None:
     import imageio.v3 as iio
 
-    ext = os.path.splitext(path)[1].lower()
+    ext = check_writer(path)
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
     if ext == ".gif":
         iio.imwrite(path, np.stack(frames), extension=".gif", duration=1000.0 / fps, loop=0)
-    elif ext == ".mp4":
-        try:
-            import imageio_ffmpeg  # noqa: F401
-        except ImportError:
-            raise RenderError("writing MP4 needs the imageio-ffmpeg package (pip install imageio-ffmpeg); "
-                              "or write a .gif") from None
-        iio.imwrite(path, np.stack(frames), extension=".mp4", fps=fps, codec="libx264", plugin="FFMPEG")
     else:
-        raise RenderError(f"{path}: the file must end in .gif or .mp4")
+        iio.imwrite(path, np.stack(frames), extension=".mp4", fps=fps, codec="libx264", plugin="FFMPEG")
 
 
 def render_rollouts(task, policy, path: str, split: str = "test", mdp: int = 0, seed: int = 0,
@@ -214,6 +220,7 @@ def render_rollouts(task, policy, path: str, split: str = "test", mdp: int = 0, 
     """
     if num_rollouts < 1:
         raise ValueError(f"num_rollouts must be >= 1, got {num_rollouts}")
+    check_writer(path)
     ensure_gl()
     params_one, M = mdp_params(task, split, mdp)
     pol = _policy_for(policy, M, mdp)
@@ -221,10 +228,11 @@ def render_rollouts(task, policy, path: str, split: str = "test", mdp: int = 0, 
     used = backend
     try:
         traj = _sample(task, params_one, pol, key, num_rollouts, noise, backend, smooth_noise)
-    except (NotImplementedError, ValueError) as e:
+    except Exception as e:  # e.g. a model field mujoco.batch cannot vary
         if backend != "native":
             raise
-        print(f"warning: the native backend cannot run {task.name!r} ({e}); rendering an MJX rollout, "
+        first = (str(e).strip().splitlines() or [type(e).__name__])[0][:200]
+        print(f"warning: the native backend cannot run {task.name!r} ({first}); rendering an MJX rollout, "
               f"replayed open loop", file=sys.stderr)
         used = "mjx"
         traj = _sample(task, params_one, pol, key, num_rollouts, noise, "mjx", smooth_noise)

@@ -15,6 +15,15 @@ from test_registry import EXAMPLE, TINY
 COMMANDS = ("run", "demo", "eval", "table", "render", "envs", "bench")
 
 
+@pytest.fixture(scope="module")
+def gl():
+    """Offscreen OpenGL (EGL or OSMesa); without it the render tests are skipped, naming what is missing."""
+    try:
+        video.ensure_gl()
+    except video.RenderError as e:
+        pytest.skip(str(e))
+
+
 def run_args(out, method, *extra):
     args = ["run", "point_damping", "--import", EXAMPLE, "--method", method, "--out", str(out), "--quiet", *extra]
     for s in TINY:
@@ -203,7 +212,7 @@ def test_event_file_format(tmp_path):
 
 
 # ---------------------------------------------------------------------- render
-def test_render_gif(s3g_run, tmp_path, capsys):
+def test_render_gif(gl, s3g_run, tmp_path, capsys):
     import imageio.v3 as iio
 
     out = tmp_path / "roll.gif"
@@ -214,7 +223,7 @@ def test_render_gif(s3g_run, tmp_path, capsys):
     assert not np.array_equal(frames[0], frames[-1])  # the mass moved
 
 
-def test_render_replays_the_rollout_exactly(s3g_run, tmp_path):
+def test_render_replays_the_rollout_exactly(gl, s3g_run, tmp_path):
     result = train.load_run(str(s3g_run / "rl"))
     info = video.render_rollouts(result.task, result.policy, str(tmp_path / "two.gif"), split="test", mdp=4,
                                  seed=3, num_rollouts=2, width=64, height=48)
@@ -222,13 +231,48 @@ def test_render_replays_the_rollout_exactly(s3g_run, tmp_path):
     assert len(info["success"]) == 2 and info["frames"] > 42
 
 
-def test_render_errors(s3g_run, capsys):
+def test_render_errors(gl, s3g_run, capsys):
     assert cli.main(["render", str(s3g_run / "rl"), "--mdp", "9"]) == 2
     assert "has 5 MDPs" in one_error(capsys)
     assert cli.main(["render", str(s3g_run / "rl"), "--images"]) == 2
     assert "has no camera observation" in one_error(capsys)
     assert cli.main(["render", str(s3g_run / "rl"), "--output", "x.avi"]) == 2
     assert "must end in .gif or .mp4" in one_error(capsys)
+    import importlib.util
+
+    if importlib.util.find_spec("imageio_ffmpeg") is None:
+        assert cli.main(["render", str(s3g_run / "rl"), "--output", "x.mp4"]) == 2
+        assert "writing MP4 needs the imageio-ffmpeg package" in one_error(capsys)
+
+
+def test_render_linear_gaussian_controllers_with_contacts(gl, tmp_path):
+    """Trajectory-only tasks: LG controllers (one, broadcast to every MDP) in the obstacle task,
+    where the particle hits the wall; the native replay is still exact."""
+    import jax.numpy as jnp
+
+    from s3g_jax.types import LinearGaussianPolicy
+
+    task = envs.make("obstacle")
+    push = jnp.zeros((1, task.T, task.dU)).at[..., 0].set(20.0)  # full force towards the wall
+    policy = LinearGaussianPolicy(jnp.zeros((1, task.T, task.dU, task.dX)), push,
+                                  jnp.tile(jnp.eye(task.dU), (1, task.T, 1, 1)))
+    info = video.render_rollouts(task, policy, str(tmp_path / "ob.gif"), split="test", mdp=5, width=48, height=32)
+    assert info["max_state_error"] == 0.0 and info["frames"] == 101  # 201 states at 50 frames per second
+    assert info["success"] == [False]
+
+
+def test_demo_prints_rl_against_s3g(s3g_run, tmp_path, capsys):
+    """s3g demo on a finished demo directory: resumes both runs (nothing left to train) and compares."""
+    import shutil
+
+    out = tmp_path / "demo"
+    shutil.copytree(s3g_run, out)
+    args = ["demo", "point_damping", "--import", EXAMPLE, "--out", str(out), "--resume", "--quiet"]
+    for s in TINY:
+        args += ["--set", s]
+    assert cli.main(args) == 0
+    text = capsys.readouterr().out
+    assert "point_damping: success over the test sweep (5 MDPs" in text and "RL policy" in text and "S3G" in text
 
 
 def test_vision_camera_images(tmp_path):

@@ -7,6 +7,7 @@ program, persistent compile cache).
 """
 
 import dataclasses
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -74,9 +75,12 @@ def task():
     return envs.make("reacher_mass")
 
 
-@pytest.fixture(scope="module")
-def rl(task):
-    """The algorithm and a short run from seed 0: states[i] before iteration i, metrics[i] of it."""
+@functools.lru_cache(maxsize=None)
+def rl_run():
+    """MDGPS with RL_CFG in the labeled MDPs of reacher_mass, seed 0: (algo, states, metrics),
+    states[i] before iteration i, metrics[i] of it. Built once per session (test_s3g and
+    test_methods use it too)."""
+    task = envs.make("reacher_mass")
     algo = mdgps.MDGPS(task, task.labeled(), RL_CFG)
     states, metrics = [algo.init(jax.random.PRNGKey(0))], []
     for _ in range(LEARN_ITERS):
@@ -84,6 +88,11 @@ def rl(task):
         states.append(s)
         metrics.append(jax.device_get(m))
     return algo, states, metrics
+
+
+@pytest.fixture(scope="module")
+def rl():
+    return rl_run()
 
 
 def test_iteration_equals_its_steps(rl):

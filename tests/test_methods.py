@@ -1,7 +1,7 @@
 """methods.run end to end on a tiny reacher_mass config: rl and s3g, errors, seeds.
 
-The parts' configs match test_mdgps and test_s3g, so the compiled iterations are shared
-(persistent compile cache).
+The parts' configs are test_mdgps's and test_s3g's, so the compiled iterations are shared
+(persistent compile cache), and the seed-0 RL run can be checked against test_mdgps's.
 """
 
 import dataclasses
@@ -15,14 +15,16 @@ import s3g_jax.envs as envs
 from s3g_jax import evaluate
 from s3g_jax.algo import methods, s3g
 from s3g_jax.types import NetworkPolicy
+from test_mdgps import RL_CFG, rl_run
+from test_s3g import IOC_CFG, NUM_DEMOS, S3G_CFG
 
 BASE = experiments.get("reacher_mass")
 EXP = dataclasses.replace(
     BASE,
-    rl=dataclasses.replace(BASE.rl, iterations=3, policy_iterations=20),
-    s3g=dataclasses.replace(BASE.s3g, iterations=2, num_samples=3, policy_iterations=20),
-    ioc=dataclasses.replace(BASE.ioc, iterations=20),
-    num_demos=3,
+    rl=dataclasses.replace(RL_CFG, iterations=3),
+    s3g=S3G_CFG,
+    ioc=IOC_CFG,
+    num_demos=NUM_DEMOS,
 )
 TASK = "reacher_mass"
 
@@ -42,9 +44,8 @@ def rl0():
 
 
 @pytest.fixture(scope="module")
-def s3g0():
-    # trains its own RL policy first (seed 0), then S3G
-    return methods.run(TASK, "s3g", EXP, seed=0)
+def s3g0(rl0):
+    return methods.run(TASK, "s3g", EXP, seed=0, rl_result=rl0)
 
 
 @pytest.fixture(scope="module")
@@ -75,7 +76,6 @@ def test_s3g_end_to_end(task, s3g0, scorer):
     assert isinstance(s3g0.policy, NetworkPolicy)
     rate = np.asarray(scorer(task.unlabeled(), s3g0.policy, jax.random.PRNGKey(0)))
     assert rate.shape == (M,) and np.all((rate >= 0) & (rate <= 1))
-    # the S3G run was given the RL run it trained first
     assert s3g0.trainer.rl is not None and s3g0.trainer.rl.method == "rl"
 
 
@@ -90,13 +90,15 @@ def test_unknown_method_lists_the_methods():
         methods.build(TASK, "reinforce", EXP)
 
 
-def test_seeds(rl0, s3g0):
-    """Same seed: identical runs (the S3G run trained its own seed-0 RL policy); another seed
-    gives another run."""
-    again = s3g0.trainer.rl
-    for a, b in zip(leaves(rl0.state), leaves(again.state)):
+def test_seeds(rl0):
+    """Same seed: identical runs; here the seed-0 run of methods.run against test_mdgps's
+    MDGPS run built by hand with the same settings (seed 0, labeled MDPs, true cost). Another
+    seed gives another run."""
+    _, states, metrics = rl_run()
+    n = EXP.rl.iterations
+    for a, b in zip(leaves(rl0.state), leaves(states[n])):
         np.testing.assert_array_equal(a, b)
-    for ha, hb in zip(rl0.history, again.history):
+    for ha, hb in zip(rl0.history, metrics[:n]):
         np.testing.assert_array_equal(ha["true_cost"], hb["true_cost"])
     rl1 = methods.run(TASK, "rl", EXP, seed=1)
     assert not np.allclose(np.asarray(rl1.state.traj.k), np.asarray(rl0.state.traj.k))

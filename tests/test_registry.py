@@ -102,12 +102,13 @@ def test_more_damping_slows_the_mass(task):
 
 def test_cli_run_custom_task(tmp_path, capsys):
     out = str(tmp_path / "pd_rl")
-    args = ["run", "point_damping", "--import", EXAMPLE, "--method", "rl", "--out", out, "--quiet"]
+    args = ["run", "point_damping", "--import", EXAMPLE, "--method", "rl", "--out", out]
     for s in TINY:
         args += ["--set", s]
     assert cli.main(args) == 0
-    text = capsys.readouterr().out
-    assert "point_damping / rl (seed 0): success over the test sweep" in text
+    captured = capsys.readouterr()
+    assert "point_damping / rl (seed 0): success over the test sweep" in captured.out
+    assert "point_damping/rl seed 0 [####################] 2/2  samples 20" in captured.err  # progress
     with open(os.path.join(out, "config.json")) as f:
         meta = json.load(f)
     assert meta["source"] == os.path.abspath(EXAMPLE) and meta["config"]["rl"]["iterations"] == 2

@@ -15,11 +15,12 @@ import pytest
 
 import experiments
 import s3g_jax.envs as envs
-from s3g_jax.algo import mdgps, s3g
+from s3g_jax.algo import s3g
 from s3g_jax.reward import ioc
 
+from test_mdgps import rl_run
+
 EXP = experiments.get("reacher_mass")
-RL_CFG = dataclasses.replace(EXP.rl, policy_iterations=20)
 S3G_CFG = dataclasses.replace(EXP.s3g, iterations=2, num_samples=3, policy_iterations=20)
 IOC_CFG = dataclasses.replace(EXP.ioc, iterations=20)
 NUM_DEMOS = 3
@@ -67,11 +68,10 @@ def task():
 
 @pytest.fixture(scope="module")
 def demos(task):
-    """D_piRL from a short RL run in the labeled MDPs of the CLEAN task."""
-    algo = mdgps.MDGPS(task, task.labeled(), RL_CFG)
-    state = algo.init(jax.random.PRNGKey(0))
-    for _ in range(RL_ITERS):
-        state, _ = algo.iteration(state)
+    """D_piRL from a short RL run in the labeled MDPs of the CLEAN task (test_mdgps's run)."""
+    algo, states, _ = rl_run()
+    assert algo.task is task and algo.labeled
+    state = states[RL_ITERS]
     d, traj = s3g.make_demos(task, algo, state, jax.random.PRNGKey(1), NUM_DEMOS)
     assert traj.cost is not None and np.all(np.isfinite(np.asarray(traj.cost)))  # labeled: true cost
     assert int(np.sum(np.asarray(d.valid))) > 0, "the RL policy never succeeded: no demos"
