@@ -1,6 +1,6 @@
 """The whole GPU measurement in one call, on a machine with one GPU, within a time budget.
 
-    python -m benchmarks.gpu --out DIR [--budget 360] [--smoke] [--backend mjx] [--sections ...]
+    python -m benchmarks.gpu --out DIR [--budget 390] [--smoke] [--backend mjx] [--sections ...]
     python -m benchmarks.gpu --report DIR       # README table from a finished run's files
 
 Items, in order (each one skipped once the total budget or its section's share is spent; every
@@ -22,8 +22,10 @@ result is written to DIR as soon as it exists, so a run stopped early keeps what
 
 Files in DIR (at most 8): summary.json (machine, every item, what was skipped and why),
 env_gpu.json, iteration_gpu.json, functions_gpu.json, stages_gpu.json. The summary is printed at
-the end. ``--smoke`` runs every item at tiny sizes (4 MDPs for the environments, 2 and 4 for the iterations, short loops) to check the
-script, on any machine (with ``--backend native`` its iterations compile in seconds on a CPU). A watchdog ends the process (writing what it has) at budget + 90 s.
+the end. ``--smoke`` runs every item at tiny sizes (4 MDPs for the environments, 4 and 2 for the
+iterations, short loops) to check the script on any machine (with ``--backend native`` its
+iterations compile in seconds on a CPU). A watchdog ends the process (writing what it has) at
+budget + 75 s: the defaults end within about 7.5 minutes on one H100.
 """
 
 from __future__ import annotations
@@ -55,7 +57,10 @@ FULL = dict(env_sizes=[65536, 1024, 8192], env_steps=20, iter_mdps=[1024, 16], f
             policy_iterations=None, repeats=3, warmup=1)
 SMOKE = dict(env_sizes=[4], env_steps=2, iter_mdps=[4, 2], func_mdps=4, ioc_steps=20, policy_iterations=20,
              repeats=1, warmup=1)
-SHARES = {"env": 0.30, "iteration": 0.50, "functions": 0.12, "stages": 0.08}  # of the total budget, cumulative caps
+# Shares of the budget (cumulative caps), sized from a run on one H100: env about 135 s (six MJX
+# programs of 10 to 19 s compile each), iteration about 115 s, functions about 35 s, stages about 50 s.
+SHARES = {"env": 0.38, "iteration": 0.32, "functions": 0.12, "stages": 0.18}
+WATCHDOG_S = 75.0
 
 
 class Run:
@@ -324,7 +329,8 @@ def load(out_dir: str):
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", default=os.path.join(common.RESULTS_DIR, "gpu"), help="output directory")
-    ap.add_argument("--budget", type=float, default=360.0, help="seconds for all items (plus start-up)")
+    ap.add_argument("--budget", type=float, default=390.0,
+                    help="seconds for all items (plus start-up; the watchdog stops the process 75 s later)")
     ap.add_argument("--smoke", action="store_true", help="tiny sizes, to check the script")
     ap.add_argument("--backend", default="mjx", choices=["mjx", "native"], help="physics of the iterations")
     ap.add_argument("--sections", nargs="+", default=list(SHARES), choices=list(SHARES))
@@ -347,12 +353,12 @@ def main(argv=None):
     budget = common.Budget(args.budget)
 
     def watchdog():
-        print(f"\n# watchdog: {args.budget + 90:.0f} s passed, stopping with what was measured", flush=True)
+        print(f"\n# watchdog: {args.budget + WATCHDOG_S:.0f} s passed, stopping with what was measured", flush=True)
         run.doc["watchdog"] = True
         run.flush()
         os._exit(3)
 
-    timer = threading.Timer(args.budget + 90.0, watchdog)
+    timer = threading.Timer(args.budget + WATCHDOG_S, watchdog)
     timer.daemon = True
     timer.start()
     caps, acc = {}, 0.0

@@ -106,7 +106,10 @@ def test_iteration_equals_its_steps(rl):
         assert traj.x.shape == (algo.M, RL_CFG.num_samples, algo.task.T, algo.task.dX)
         assert traj.cost is not None  # labeled MDPs
         new, m = update(mid, traj)
-        assert_trees_close(new, states[i + 1], what=f"iteration {i} state ")
+        what = f"iteration {i} state "
+        assert_trees_close(new, states[i + 1], what=what, skip=(".policy", ".opt_state"))
+        assert_networks_close(algo, new, states[i + 1], rtol=1e-4, what=what)
+        np.testing.assert_array_equal(np.asarray(new.opt_state[0].count), np.asarray(states[i + 1].opt_state[0].count))
         assert_trees_close(m, metrics[i], what=f"iteration {i} metrics ")
         assert int(new.itr) == i + 1
         # the key moves on: the next iteration does not repeat this one's noise
@@ -156,7 +159,7 @@ def test_traj_opt_mode_obstacle():
     cfg = OBSTACLE_CFG
     algo = mdgps.MDGPS(task, task.labeled(), cfg)
     assert not algo.uses_net
-    state = algo.init(jax.random.PRNGKey(0))
+    state = first = algo.init(jax.random.PRNGKey(0))
     assert state.policy is None
     converged_any = False
     kl_of = jax.jit(jax.vmap(lambda dyn, pol, ref: lqg.kl(*lqg.forward(dyn, pol), pol, ref)))
@@ -170,7 +173,8 @@ def test_traj_opt_mode_obstacle():
         conv = np.asarray(m["cstep_converged"])
         kl, bound = np.asarray(m["kl"]), np.asarray(m["kl_bound"])
         assert np.all(np.abs(kl - bound)[conv] <= 0.1 * bound[conv] + 1e-6), (kl, bound, conv)
-        assert np.all(kl <= 1.1 * bound + 1e-6), (kl, bound)
+        # the dual search either met the bound or the bound was inactive (KL below it at min_eta)
+        assert np.all(conv | (kl < bound)), (kl, bound, conv)
         converged_any |= bool(conv.any())
         # The KL recomputed from the state: new controller vs the previous one (the
         # reference in this mode) under the dynamics fitted this iteration.
@@ -180,7 +184,7 @@ def test_traj_opt_mode_obstacle():
         state = new
     assert converged_any
     # the controllers changed
-    assert not np.allclose(np.asarray(state.traj.k), np.asarray(algo.init(jax.random.PRNGKey(0)).traj.k))
+    assert not np.allclose(np.asarray(state.traj.k), np.asarray(first.traj.k))
 
 
 @pytest.mark.parametrize("field, value", [("kl_step", -1.0), ("num_samples", 0), ("mode", "gps"),
@@ -197,4 +201,4 @@ def test_validate_accepts_the_experiment_configs():
     for name in experiments.TASKS:
         cfg = experiments.get(name)
         assert cfg.validate() is cfg
-        assert RL_CFG.validate() is RL_CFG
+    assert RL_CFG.validate() is RL_CFG

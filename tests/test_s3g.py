@@ -163,6 +163,7 @@ def test_information_barrier(run, poisoned, demos):
         assert all_finite(s.samples) and all_finite(s.proposals), f"iteration {i}: archives"
         assert all_finite(m) and bool(m["finite"]), f"iteration {i}: metrics {m}"
         assert "true_cost" not in m  # unlabeled samples carry no reward
+    assert POISON_CALLS["n"] == 0, "the step-by-step S3G called the true cost"
     # the poison is live: anything that did evaluate it would get NaN
     x = jnp.zeros(poisoned.dX)
     assert np.isnan(float(poisoned.true_cost(x, jnp.zeros(poisoned.dU), 0)))
