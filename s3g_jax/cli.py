@@ -336,7 +336,7 @@ def cmd_demo(args):
         s3g = json.load(f)
     print()
     print(f"{args.task}: success over the test sweep ({len(rl['test'])} MDPs, "
-          f"{config.eval_rollouts} noisy rollouts each)")
+          + (f"{config.eval_rollouts} noisy rollouts each)" if config.eval_noise else "the policy's mean action)"))
     print(f"  {'MDP parameter':>14}  {'RL policy':>9}  {'S3G':>6}")
     for v, a, b in zip(rl["test_values"], rl["test"], s3g["test"]):
         print(f"  {v:>14.4g}  {100 * a:8.0f}%  {100 * b:5.0f}%")

@@ -201,7 +201,11 @@ def _write(path: str, frames: list, fps: float) -> None:
     if ext == ".gif":
         iio.imwrite(path, np.stack(frames), extension=".gif", duration=1000.0 / fps, loop=0)
     else:
-        iio.imwrite(path, np.stack(frames), extension=".mp4", fps=fps, codec="libx264", plugin="FFMPEG")
+        import warnings
+
+        with warnings.catch_warnings():  # ffmpeg runs as a subprocess (fork + exec at once)
+            warnings.filterwarnings("ignore", message=r"os\.fork\(\) was called")
+            iio.imwrite(path, np.stack(frames), extension=".mp4", fps=fps, codec="libx264", plugin="FFMPEG")
 
 
 def render_rollouts(task, policy, path: str, split: str = "test", mdp: int = 0, seed: int = 0,
