@@ -265,6 +265,8 @@ def cmd_render(args):
     from s3g_jax import train, video
 
     _check_positive("--rollouts", args.rollouts)
+    if args.mean and args.noise:
+        raise UsageError("--mean and --noise exclude each other")
     if args.output:
         try:
             video.check_writer(args.output)
@@ -282,9 +284,10 @@ def cmd_render(args):
         paths = video.save_observation_images(task, out_dir, split=args.split)
         print(f"wrote {len(paths)} camera images (t = 0, one per MDP) to {out_dir}")
     out = args.output or os.path.join(args.dir, f"rollout_{args.split}_mdp{args.mdp}.gif")
+    noise = args.noise or (not args.mean and bool(getattr(result.trainer.config, "eval_noise", True)))
     try:
         info = video.render_rollouts(task, result.policy, out, split=args.split, mdp=args.mdp, seed=args.seed,
-                                     num_rollouts=args.rollouts, noise=not args.mean,
+                                     num_rollouts=args.rollouts, noise=noise,
                                      width=args.width, height=args.height)
     except video.RenderError as e:
         raise UsageError(str(e)) from None
@@ -454,7 +457,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="which MDPs (default test)")
     sp.add_argument("--mdp", type=int, default=0, help="index of the MDP in the split (default 0)")
     sp.add_argument("--rollouts", type=int, default=1, help="rollouts, one after the other (default 1)")
-    sp.add_argument("--mean", action="store_true", help="the policy's mean actions (no exploration noise)")
+    sp.add_argument("--mean", action="store_true", help="the policy's mean actions, no exploration noise "
+                                                        "(default as the evaluation: the config's eval_noise)")
+    sp.add_argument("--noise", action="store_true", help="with the policy's exploration noise")
     sp.add_argument("--output", help="output file, .gif or .mp4 (default DIR/rollout_SPLIT_mdpK.gif)")
     sp.add_argument("--width", type=int, default=320, help="frame width in pixels (default 320)")
     sp.add_argument("--height", type=int, default=240, help="frame height in pixels (default 240)")
@@ -511,7 +516,7 @@ def main(argv=None) -> int:
     except methods.TrainingDiverged as e:
         print(f"s3g: error: {e}", file=sys.stderr)
         return EXIT_DIVERGED
-    except getattr(methods, "NoDemonstrations", ()) as e:  # the RL policy never succeeded
+    except train.NoDemonstrations as e:  # the RL policy never succeeded: nothing to learn from
         print(f"s3g: error: {e}", file=sys.stderr)
         return EXIT_USAGE
     except KeyboardInterrupt:

@@ -49,6 +49,10 @@ class CheckpointError(RuntimeError):
     """A run directory cannot be resumed or loaded (incompatible config, no readable checkpoint)."""
 
 
+class NoDemonstrations(RuntimeError):
+    """Regression or S3G cannot start: none of the RL policy's rollouts in the labeled MDPs succeeded."""
+
+
 MANIFEST = "s3g_manifest.json"
 TIMING_KEYS = ("seconds", "compile_seconds")
 
@@ -484,20 +488,29 @@ _TRAINERS: "OrderedDict[tuple, methods.Trainer]" = OrderedDict()
 _TRAINER_CACHE_SIZE = 8
 
 
+def _build(task_name, method, config, seed, rl_result) -> methods.Trainer:
+    try:
+        return methods.build(task_name, method, config, seed, rl_result)
+    except RuntimeError as e:
+        if "no demonstrations" not in str(e):
+            raise
+        raise NoDemonstrations(str(e)) from None
+
+
 def _trainer(task_name, method, config, seed, rl_result) -> methods.Trainer:
     from s3g_jax import envs
 
     if rl_result is not None:  # depends on the RL run's state: not shared
-        return methods.build(task_name, method, config, seed, rl_result)
+        return _build(task_name, method, config, seed, rl_result)
     try:
         key = (task_name, id(envs.make(task_name)), method, config, seed)
         hash(key)
     except TypeError:
-        return methods.build(task_name, method, config, seed, rl_result)
+        return _build(task_name, method, config, seed, rl_result)
     if key in _TRAINERS:
         _TRAINERS.move_to_end(key)
         return _TRAINERS[key]
-    trainer = methods.build(task_name, method, config, seed, rl_result)
+    trainer = _build(task_name, method, config, seed, rl_result)
     _TRAINERS[key] = trainer
     while len(_TRAINERS) > _TRAINER_CACHE_SIZE:
         _TRAINERS.popitem(last=False)

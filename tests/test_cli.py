@@ -170,6 +170,19 @@ def test_rl_from_checks(s3g_run, tmp_path, capsys):
     assert "its RL settings differ from this run's (kl_step: 2.0 -> 1.0)" in one_error(capsys)
 
 
+def test_no_demonstrations_is_one_clear_error(s3g_run, tmp_path, capsys, monkeypatch):
+    """An RL policy that never succeeded leaves S3G nothing to learn from: one message, exit code 2."""
+    from s3g_jax.algo import methods
+
+    def build(task_name, method, *args, **kwargs):
+        raise RuntimeError(f"{task_name}: none of the RL policy's 10 rollouts in the labeled MDPs succeeded, "
+                           f"so there are no demonstrations for {method}; train the RL policy longer")
+
+    monkeypatch.setattr(methods, "build", build)
+    assert cli.main(run_args(tmp_path / "s", "s3g", "--rl-from", str(s3g_run / "rl"))) == 2
+    assert "so there are no demonstrations for s3g; train the RL policy longer" in one_error(capsys)
+
+
 def test_eval_prints_the_table(s3g_run, capsys):
     with open(s3g_run / "eval.json") as f:
         at_the_end = json.load(f)
