@@ -49,8 +49,7 @@ class CheckpointError(RuntimeError):
     """A run directory cannot be resumed or loaded (incompatible config, no readable checkpoint)."""
 
 
-class NoDemonstrations(RuntimeError):
-    """Regression or S3G cannot start: none of the RL policy's rollouts in the labeled MDPs succeeded."""
+NoDemonstrations = methods.NoDemonstrations
 
 
 MANIFEST = "s3g_manifest.json"
@@ -489,12 +488,7 @@ _TRAINER_CACHE_SIZE = 8
 
 
 def _build(task_name, method, config, seed, rl_result) -> methods.Trainer:
-    try:
-        return methods.build(task_name, method, config, seed, rl_result)
-    except RuntimeError as e:
-        if "no demonstrations" not in str(e):
-            raise
-        raise NoDemonstrations(str(e)) from None
+    return methods.build(task_name, method, config, seed, rl_result)
 
 
 def _trainer(task_name, method, config, seed, rl_result) -> methods.Trainer:

@@ -42,6 +42,10 @@ class TrainingDiverged(RuntimeError):
     """A training step produced a non-finite quantity."""
 
 
+class NoDemonstrations(RuntimeError):
+    """Regression or S3G cannot start: none of the RL policy's rollouts in the labeled MDPs succeeded."""
+
+
 @dataclasses.dataclass
 class Trainer:
     """One method on one task: ``init(key) -> state``, ``step(state) -> (state, metrics)``."""
@@ -130,9 +134,9 @@ def build(task_name: str, method: str, config=None, seed: int = 0, rl_result: Op
     _check_method(method)
     task = envs.make(task_name)
     if config is None:
-        import experiments
+        from s3g_jax import registry
 
-        config = experiments.get(task_name)
+        config = registry.config(task_name)
     config.validate()
     cfg = _part(config, method, seed)
     if method in ("rl", "oracle"):
@@ -154,7 +158,7 @@ def build(task_name: str, method: str, config=None, seed: int = 0, rl_result: Op
     k_demo, k_reg = jax.random.split(key)
     demos, demo_traj = s3g_lib.make_demos(task, algo_rl, rl_state, k_demo, config.num_demos, context_fn)
     if int(np.asarray(demos.valid).sum()) == 0:
-        raise RuntimeError(f"{task_name}: none of the RL policy's {demos.valid.shape[0]} rollouts in the labeled "
+        raise NoDemonstrations(f"{task_name}: none of the RL policy's {demos.valid.shape[0]} rollouts in the labeled "
                            f"MDPs succeeded, so there are no demonstrations for {method}; train the RL policy longer")
 
     policy_init = _init_from_rl(task, cfg, rl_result) if config.init_from_rl else None
@@ -184,8 +188,10 @@ def fit_regression_cost(task, config, algo_rl, rl_state, demo_traj, context_fn, 
     controllers, all in the labeled MDPs), then frozen."""
     rc = config.regression_fit
     k_init, k_fit, k_net = jax.random.split(key, 3)
-    init_traj = rollout.sample(task, algo_rl.params, algo_rl.initial_controllers(algo_rl.initial_state_vectors()),
-                               k_init, config.num_demos, labeled=True, smooth_noise=algo_rl.config.smooth_noise)
+    sample = jax.jit(lambda p, pol, k: rollout.sample(task, p, pol, k, config.num_demos, labeled=True,
+                                                      smooth_noise=algo_rl.config.smooth_noise,
+                                                      backend=algo_rl.config.backend))
+    init_traj = sample(algo_rl.params, algo_rl.initial_controllers(algo_rl.initial_state_vectors()), k_init)
     xs = jnp.concatenate([demo_traj.x, init_traj.x], axis=1)
     us = jnp.concatenate([demo_traj.u, init_traj.u], axis=1)
     labels = jnp.concatenate([demo_traj.cost, init_traj.cost], axis=1) * rc.label_scale
