@@ -175,7 +175,7 @@ def test_no_demonstrations_is_one_clear_error(s3g_run, tmp_path, capsys, monkeyp
     from s3g_jax.algo import methods
 
     def build(task_name, method, *args, **kwargs):
-        raise RuntimeError(f"{task_name}: none of the RL policy's 10 rollouts in the labeled MDPs succeeded, "
+        raise methods.NoDemonstrations(f"{task_name}: none of the RL policy's 10 rollouts in the labeled MDPs succeeded, "
                            f"so there are no demonstrations for {method}; train the RL policy longer")
 
     monkeypatch.setattr(methods, "build", build)
