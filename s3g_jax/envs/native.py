@@ -46,7 +46,8 @@ class _Sim:
     def __init__(self, task, nsim: int, nthread: int):
         m = task.mj_model
         if m.na:
-            raise NotImplementedError(f"task {task.name!r}: actuator activations (na > 0) are not carried")
+            raise ValueError(f"task {task.name!r}: the native backend carries qpos and qvel only, and this model has "
+                             f"actuator activations (na = {m.na}); use backend='mjx'")
         self.task = task  # keeps the task alive, so its id is not reused
         self.batch = mjbatch.Batch(m, nsim=nsim, nthread=nthread)
         b = self.batch
