@@ -140,7 +140,7 @@ def env_section(run: Run, p, budget, cap_s):
     from benchmarks import env_throughput as et
     from s3g_jax import envs
 
-    for name in TASKS_ENV:
+    for name in p.get("env_tasks", TASKS_ENV):
         task = envs.make(name)
         key = jax.random.PRNGKey(0)
         gain = et.controller(task, key)
@@ -334,6 +334,11 @@ def main(argv=None):
     ap.add_argument("--smoke", action="store_true", help="tiny sizes, to check the script")
     ap.add_argument("--backend", default="mjx", choices=["mjx", "native"], help="physics of the iterations")
     ap.add_argument("--sections", nargs="+", default=list(SHARES), choices=list(SHARES))
+    ap.add_argument("--env-tasks", nargs="+", help=f"tasks of the env section (default {' '.join(TASKS_ENV)})")
+    ap.add_argument("--env-sizes", nargs="+", type=int, help="numbers of MDPs of the env section")
+    ap.add_argument("--shares", nargs="+", type=float,
+                    help="budget shares of env, iteration, functions, stages (default "
+                         f"{' '.join(str(v) for v in SHARES.values())})")
     ap.add_argument("--report", metavar="DIR", help="only rebuild the README table from DIR's files")
     ap.add_argument("--no-readme", action="store_true")
     args = ap.parse_args(argv)
@@ -346,6 +351,15 @@ def main(argv=None):
         return
 
     p = dict(SMOKE if args.smoke else FULL)
+    if args.env_tasks:
+        p["env_tasks"] = list(args.env_tasks)
+    if args.env_sizes:
+        p["env_sizes"] = list(args.env_sizes)
+    shares = dict(SHARES)
+    if args.shares:
+        if len(args.shares) != len(SHARES) or any(v < 0 for v in args.shares):
+            ap.error(f"--shares takes {len(SHARES)} non-negative numbers ({', '.join(SHARES)})")
+        shares = dict(zip(SHARES, args.shares))
     info = common.machine_info()
     run = Run(args.out, info, {"smoke": args.smoke, "budget_s": args.budget, "backend": args.backend, **p})
     print(f"# gpu benchmarks on {common.describe(info)}; device {info['device_kind']}; budget {args.budget:.0f} s",
@@ -362,8 +376,8 @@ def main(argv=None):
     timer.daemon = True
     timer.start()
     caps, acc = {}, 0.0
-    for s in SHARES:
-        acc += SHARES[s]
+    for s in shares:
+        acc += shares[s]
         caps[s] = acc * args.budget
     keep: Dict[int, Any] = {}
     if "env" in args.sections:

@@ -221,9 +221,10 @@ def _rl_from(run_dir, task, method, config):
     meta = train.read_run_meta(run_dir)
     if meta["method"] != "rl" or meta["task"] != task:
         raise UsageError(f"--rl-from {run_dir}: that is a {meta['task']}/{meta['method']} run, not {task}/rl")
-    if meta["config"].get("rl") != train.config_to_dict(config)["rl"]:
+    saved = train.complete_config(task, meta["config"])
+    if saved["rl"] != train.config_to_dict(config)["rl"]:
         raise UsageError(f"--rl-from {run_dir}: its RL settings differ from this run's "
-                         f"({'; '.join(train.config_diff(meta['config']['rl'], train.config_to_dict(config)['rl'])[:4])})")
+                         f"({'; '.join(train.config_diff(saved['rl'], train.config_to_dict(config)['rl'])[:4])})")
     result = train.load_run(run_dir)
     if result.iterations_done < result.trainer.iterations:
         raise UsageError(f"--rl-from {run_dir}: the RL run is not finished ({result.iterations_done} of "

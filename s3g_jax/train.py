@@ -99,6 +99,12 @@ def config_diff(old: dict, new: dict) -> list:
             for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k)]
 
 
+def complete_config(task_name: str, values: dict) -> dict:
+    """A saved config's JSON form with the fields it lacks (added to the library after the run
+    was made) filled in with the task's defaults, which is what the run used."""
+    return config_to_dict(config_from_dict(_default_config(task_name), values))
+
+
 def _default_config(task_name: str):
     from s3g_jax import registry
 
@@ -460,7 +466,7 @@ def _check_config(out_dir: str, meta: dict, resume: bool) -> None:
         what = {k: old.get(k) for k in ("task", "method", "seed")}
         now = {k: meta[k] for k in ("task", "method", "seed")}
         diff = [f"{k}: {what[k]!r} -> {now[k]!r}" for k in what if what[k] != now[k]]
-        diff += config_diff(old.get("config", {}), meta["config"])
+        diff += config_diff(complete_config(meta["task"], old.get("config", {})), meta["config"])
         if diff:
             shown = "; ".join(diff[:6]) + (f"; and {len(diff) - 6} more" if len(diff) > 6 else "")
             raise CheckpointError(
@@ -670,8 +676,8 @@ def load_run(run_dir: str, rl_result=None) -> methods.RunResult:
     meta = read_run_meta(run_dir)
     task_name, method, seed = meta["task"], meta["method"], meta["seed"]
     config = config_from_dict(_default_config(task_name), meta["config"])
-    if config_to_dict(config) != meta["config"]:
-        diff = config_diff(meta["config"], config_to_dict(config))
+    if config_to_dict(config) != complete_config(task_name, meta["config"]):
+        diff = config_diff(complete_config(task_name, meta["config"]), config_to_dict(config))
         raise CheckpointError(f"{run_dir}: its config cannot be rebuilt ({'; '.join(diff[:4])})")
     if _needs_rl(method, config) and rl_result is None:
         rl_result = load_run(os.path.normpath(os.path.join(run_dir, meta.get("rl_dir", "rl"))))

@@ -150,3 +150,15 @@ def test_heavier_arm_moves_less():
     moved = np.abs(np.asarray(q)).sum(axis=1)
     assert np.all(np.diff(moved) < 0), moved
     assert moved[-1] < 0.1 * moved[0]
+
+
+def test_heavy_arms_at_joint_limits_match_mjx():
+    """Heavy arms pushed into their joint limits: the limit constraints' softness depends on
+    dof_invweight0, which mj_setConst recomputes for the native backend and the task's
+    param_fields writes for MJX. Without it the two backends part by 0.6 rad here."""
+    task = _task("reacher_mass")
+    params = {"density": jnp.asarray([1e3, 1e7, 1e8, 10.0**8.3])}
+    U = jnp.full((50, 4, 2), 0.5, jnp.float32)
+    (_, (mq, _, _, _)), (_, (nq, _, _, _)) = mjx_rollout(task, params, U), native_rollout(task, params, U)
+    assert np.abs(nq[-1]).max() > 3.0  # at the limits
+    np.testing.assert_allclose(mq, nq, atol=5e-3)

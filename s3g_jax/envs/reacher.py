@@ -128,11 +128,28 @@ def make_reacher_mass() -> Task:
     m = mujoco.MjModel.from_xml_string(xml)
     arm = np.array([body_id(m, n) for n in ("body0", "body1", "fingertip")])
 
+    # The joint-space inertia at qpos0 is linear in the arm's density plus the armature:
+    # M(s) = s M_arm + diag(armature). MuJoCo's mj_setConst derives dof_invweight0 (the
+    # joint-limit constraints' regularisation scale) from it as diag(M^-1); MJX does not
+    # recompute it when masses change, so it is written here (the native backend's set_const
+    # gives the same numbers).
+    d = mujoco.MjData(m)
+    mujoco.mj_forward(m, d)
+    full = np.zeros((m.nv, m.nv))
+    mujoco.mj_fullM(m, d, full)
+    assert m.nv == 2, "the closed-form inverse below is for the 2-joint arm"
+    armature = np.asarray(m.dof_armature, np.float64)
+    m_arm = jnp.asarray(full - np.diag(armature), jnp.float32)
+    armature = jnp.asarray(armature, jnp.float32)
+
     def param_fields(base, params):
         scale = params["density"] / BASE_DENSITY
         mass = base["body_mass"].at[arm].multiply(scale)
         inertia = base["body_inertia"].at[arm].multiply(scale)
-        return {"body_mass": mass, "body_inertia": inertia}
+        M = scale * m_arm + jnp.diag(armature)
+        det = M[0, 0] * M[1, 1] - M[0, 1] * M[1, 0]
+        invweight = jnp.stack([M[1, 1], M[0, 0]]) / det
+        return {"body_mass": mass, "body_inertia": inertia, "dof_invweight0": invweight}
 
     return Task(
         name="reacher_mass",
