@@ -23,8 +23,9 @@ JAX functions, each ``jax.jit`` of a ``jax.vmap`` over the M conditions where MD
   distill      MDGPS.s_step: the config's S-step updates (1000) on all M N T rows;
   ioc_update   ioc.ioc_update, --ioc-steps Adam steps on S3G-shaped archives (full capacity:
                iterations x M x N samples, the demos, batches of the task's IOC config);
-  refresh_log_q  ioc.refresh_log_q of both archives under the full proposal archive (what every
-               S3G reward update does first).
+  refresh_log_q  ioc.refresh_log_q of both archives under the full proposal archive (the full
+               recomputation; the S3G reward update now updates log q incrementally, timed by
+               ``benchmarks.reward_update``).
 
 NumPy baselines (float64, ``benchmarks.numpy_reference``, a Python loop over conditions):
 

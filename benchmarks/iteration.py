@@ -31,8 +31,9 @@ stage whose first run takes over 5 s, the median of that run and one more):
   linearize      the network's Jacobian linearisation (MDGPS mode);
   cstep          the KL-constrained LQG dual search (vmapped over conditions);
   sstep          distillation, ``policy_iterations`` Adam steps;
-  reward_update  S3G only: refresh log q of every archived trajectory + ``ioc.iterations`` Adam steps;
-  refresh_log_q  S3G only: the refresh alone (part of reward_update).
+  reward_update  S3G only: the incremental log q update (``ioc.update_log_q``) + ``ioc.iterations`` Adam steps;
+  refresh_log_q  S3G only: the full recomputation of log q (``ioc.refresh_log_q``: every proposal slot
+                 against every archive slot; what the reward update did before log q was incremental).
 
 ``other`` = iteration minus the sum of the stages (step size, archive writes, metrics, minus what
 fusion saves). Targets: reacher_mass MDGPS iteration < 0.5 s, reacher_mass S3G iteration < 2 s,
@@ -276,9 +277,10 @@ def markdown(doc: Dict[str, Any]) -> str:
         notes = []
         for r in staged:
             if "refresh_log_q" in r["stages"]:
-                notes.append(f"{r['task']} s3g: refresh_log_q alone {common.fmt_s(r['stages']['refresh_log_q']['run_s'])}"
-                             f" of the reward update ({r['proposal_capacity']} proposal slots x "
-                             f"{r['sample_capacity']} archive slots, all computed from the first iteration on); "
+                notes.append(f"{r['task']} s3g: the full log q recomputation (refresh_log_q, not part of the "
+                             f"reward update, which updates log q incrementally) "
+                             f"{common.fmt_s(r['stages']['refresh_log_q']['run_s'])} ({r['proposal_capacity']} "
+                             f"proposal slots x {r['sample_capacity']} archive slots); "
                              f"{r['ioc_iterations']} reward steps.")
         if notes:
             out.append("\n" + "\n".join(f"- {n}" for n in notes))

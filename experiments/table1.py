@@ -26,7 +26,33 @@ from s3g_jax import evaluate as evaluate_lib
 from s3g_jax import train
 
 METHODS = ("rl", "regression", "s3g", "oracle")
-NAMES = {"rl": "RL policy", "regression": "reward regression", "s3g": "S3G", "oracle": "oracle"}
+# Ablations run beside the four methods when asked for (--methods ... s3g_uniform): a method with
+# config overrides, kept in its own run directory and its own (paper-less) table column.
+VARIANTS = {"s3g_uniform": ("s3g", lambda c: dataclasses.replace(
+    c, ioc=dataclasses.replace(c.ioc, importance_weights="uniform")))}
+NAMES = {"rl": "RL policy", "regression": "reward regression", "s3g": "S3G", "oracle": "oracle",
+         "s3g_uniform": "S3G, uniform weights"}
+
+
+def _columns(present):
+    """The table's methods: the paper's four, then any ablation that was run."""
+    return list(METHODS) + [m for m in VARIANTS if m in present]
+
+
+def _header(cols):
+    cells = [f"{NAMES[m]} (ours) | paper" if m in METHODS else f"{NAMES[m]} (ours)" for m in cols]
+    return ["| task | " + " | ".join(cells) + " |",
+            "|---|" + "".join("---|---|" if m in METHODS else "---|" for m in cols)]
+
+
+def _cells(task_name, cols, result_of):
+    cells = []
+    for m in cols:
+        r = result_of(m)
+        cells.append("-" if r is None else f"{r['mean']:.0f} ± {r['std']:.0f}%")
+        if m in METHODS:
+            cells.append(f"{PAPER[task_name][METHODS.index(m)]}%")
+    return cells
 # Paper Table 1 (success rates, %): RL / regression / S3G / oracle.
 PAPER = {
     "obstacle": (65, 29, 79, 36),
@@ -68,6 +94,10 @@ def run_task(task_name, seeds, methods, runs_dir, quick=False, progress=True, ba
             t0 = time.perf_counter()
             if m == "rl":
                 res = rl
+            elif m in VARIANTS:
+                method, change = VARIANTS[m]
+                res = train.train(task_name, method, change(config), seed, os.path.join(base, m), resume=True,
+                                  progress=progress, rl_result=rl)
             else:
                 res = train.train(task_name, m, config, seed, os.path.join(base, m), resume=True,
                                   progress=progress, rl_result=rl)
@@ -80,20 +110,18 @@ def run_task(task_name, seeds, methods, runs_dir, quick=False, progress=True, ba
 
 def write_outputs(all_results, out_dir, seeds, wall):
     os.makedirs(out_dir, exist_ok=True)
-    rows = ["| task | " + " | ".join(f"{NAMES[m]} (ours) | paper" for m in METHODS) + " |",
-            "|---|" + "---|---|" * len(METHODS)]
+    cols = _columns({m for _, results, _ in all_results.values() for m in results if results[m]})
+    rows = _header(cols)
     summary = {}
     for task_name, (config, results, _) in all_results.items():
-        cells, summary[task_name] = [], {}
-        for i, m in enumerate(METHODS):
-            if m not in results or not results[m]:
-                cells += ["-", f"{PAPER[task_name][i]}%"]
+        summary[task_name] = {}
+        for m in results:
+            if not results[m]:
                 continue
             per_seed = [100 * float(np.mean(r["test"])) for r in results[m]]
             summary[task_name][m] = {"mean": float(np.mean(per_seed)), "std": float(np.std(per_seed)),
                                      "per_seed": per_seed}
-            cells += [f"{np.mean(per_seed):.0f} ± {np.std(per_seed):.0f}%", f"{PAPER[task_name][i]}%"]
-        rows.append(f"| {task_name} | " + " | ".join(cells) + " |")
+        rows.append(f"| {task_name} | " + " | ".join(_cells(task_name, cols, summary[task_name].get)) + " |")
         plot_figure3(task_name, config, results, os.path.join(out_dir, f"figure3_{task_name}.png"))
     text = [
         "# Table 1: success over each task's test sweep",
@@ -138,7 +166,7 @@ def plot_figure3(task_name, config, results, path):
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(5.5, 3.6))
-    for m in METHODS:
+    for m in _columns(results):
         if m not in results or not results[m]:
             continue
         x = np.asarray(results[m][0]["test_values"])
@@ -180,16 +208,12 @@ def merge(paths, out_dir):
         summary.update(d["summary"])
         seeds, machine = d["seeds"], d["machine"]
         wall += d["wall_seconds"]
-    rows = ["| task | " + " | ".join(f"{NAMES[m]} (ours) | paper" for m in METHODS) + " |",
-            "|---|" + "---|---|" * len(METHODS)]
+    cols = _columns({m for t in summary.values() for m in t})
+    rows = _header(cols)
     for task_name in experiments.TASKS:
         if task_name not in summary:
             continue
-        cells = []
-        for i, m in enumerate(METHODS):
-            r = summary[task_name].get(m)
-            cells += ["-" if r is None else f"{r['mean']:.0f} ± {r['std']:.0f}%", f"{PAPER[task_name][i]}%"]
-        rows.append(f"| {task_name} | " + " | ".join(cells) + " |")
+        rows.append(f"| {task_name} | " + " | ".join(_cells(task_name, cols, summary[task_name].get)) + " |")
     text = ["# Table 1: success over each task's test sweep", "",
             f"Mean ± standard deviation over {len(seeds)} training seeds ({', '.join(map(str, seeds))}); each "
             "policy's mean evaluated in every MDP of the test sweep (a superset of the labeled and unlabeled MDPs, "
@@ -206,7 +230,7 @@ def merge(paths, out_dir):
 if __name__ == "__main__":
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--tasks", nargs="*")
-    p.add_argument("--methods", nargs="*", choices=METHODS)
+    p.add_argument("--methods", nargs="*", choices=METHODS + tuple(VARIANTS))
     p.add_argument("--seeds", type=int, default=3)
     p.add_argument("--out", default="docs/results")
     p.add_argument("--runs", default=None, help="run directories (default runs/table1)")

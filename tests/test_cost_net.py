@@ -1,5 +1,6 @@
 """Learned cost: formula vs NumPy, nonnegativity, gradients, trajectory sums, vision variant."""
 
+import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -79,6 +80,34 @@ def test_trajectory_cost_sums_and_batches():
         params, jnp.stack([o, -o]), jnp.stack([u, u]))
     np.testing.assert_allclose(vm[0], per_step.sum(), rtol=1e-5)
     np.testing.assert_allclose(vm[1], traj(params, -o, u), rtol=1e-5)
+    # per-step costs and quadratic parts from one pass
+    steps, quad = jax.jit(fns.trajectory_parts)(params, o, u)
+    np.testing.assert_allclose(steps, per_step, rtol=1e-5)
+    np.testing.assert_allclose(quad, [_np_cost(params, np.asarray(o[t], np.float64),
+                                               np.asarray(u[t], np.float64))[1] for t in range(T)], rtol=1e-5)
+
+
+class _NoParts(nn.Module):
+    """A cost module without a ``parts`` method: trajectory_parts falls back to two passes."""
+
+    def setup(self):
+        self.dense = nn.Dense(3)
+
+    def quadratic(self, o):
+        return jnp.sum(jnp.square(self.dense(o)))
+
+    def __call__(self, o, u):
+        return self.quadratic(o) + jnp.sum(jnp.square(u))
+
+
+def test_trajectory_parts_fallback():
+    mod = _NoParts()
+    params = jax.jit(mod.init)(jax.random.key(0), jnp.zeros(dO), jnp.zeros(dU))
+    fns = C.make_cost_fns(mod)
+    o, u = _randn(7, (T, dO)), _randn(8, (T, dU))
+    steps, quad = jax.jit(fns.trajectory_parts)(params, o, u)
+    np.testing.assert_allclose(steps, jax.jit(fns.step_costs)(params, o, u), rtol=1e-6)
+    np.testing.assert_allclose(quad, jax.jit(fns.quadratic_parts)(params, o), rtol=1e-6)
 
 
 def test_gradients():
@@ -123,6 +152,12 @@ def test_vision_cost_net_frozen_and_finetuned():
         np.testing.assert_allclose(jax.jit(fns.step_cost)(params, obs, u),
                                    _np_cost(flat_params, np.asarray(flat, np.float64),
                                             np.asarray(u, np.float64))[0], rtol=1e-4)
+        if not train_conv:  # the one-pass parts (cost, quadratic part) of a 2-step trajectory
+            o2 = jax.tree.map(lambda a: jnp.stack([a, a]), obs)
+            steps, quad = jax.jit(fns.trajectory_parts)(params, o2, jnp.stack([u, 2 * u]))
+            np.testing.assert_allclose(steps, jax.jit(fns.step_costs)(params, o2, jnp.stack([u, 2 * u])),
+                                       rtol=1e-5)
+            np.testing.assert_allclose(quad, jax.jit(fns.quadratic_parts)(params, o2), rtol=1e-5)
         g = jax.jit(jax.grad(fns.step_cost))(params, obs, u)
         conv_g = float(jnp.abs(g["params"]["trunk"]["conv1"]["kernel"]).max())
         if train_conv:

@@ -283,3 +283,104 @@ def test_refresh_log_q():
     np.testing.assert_allclose(arc.log_q[:4],
                                jax.jit(ioc.trajectory_log_density)(x, u, props, counts), atol=1e-5)
     np.testing.assert_array_equal(arc.log_q[4:], 0.0)
+
+
+@functools.partial(jax.jit, static_argnames=("num_new", "block_size"))
+def _update_and_refresh(arc, props, counts, new, num_new, block_size=None):
+    return (ioc.update_log_q(arc, props, counts, new, num_new, block_size),
+            ioc.refresh_log_q(arc, props, counts))
+
+
+def test_update_log_q_equals_full_recomputation():
+    """Incremental log q after several appends (random proposals and counts, padding proposal
+    slots holding NaN, a ring buffer that wraps, never-written slots holding NaN) equals
+    refresh_log_q's full recomputation; demos with invalid entries likewise."""
+    T, dU, dX, Pcap, Mp, n, cap = 3, 2, 3, 9, 2, 4, 10
+    rng = np.random.default_rng(7)
+    real = _random_proposals(11, Pcap, T, dU, dX)
+    nan = jnp.full_like
+    props = LinearGaussianPolicy(nan(real.K, jnp.nan), nan(real.k, jnp.nan), nan(real.cov, jnp.nan))
+    counts = jnp.zeros(Pcap)
+
+    def add(props, counts, slots):
+        sl = jnp.asarray(slots)
+        props = jax.tree.map(lambda buf, src: buf.at[sl].set(src[sl]), props, real)
+        return props, counts.at[sl].set(jnp.asarray(rng.uniform(0.5, 20.0, len(slots)), jnp.float32))
+
+    props, counts = add(props, counts, [0, 1])  # the "demo" proposals
+    x0, u0 = _randn(20, (T, dX)), _randn(21, (T, dU))
+    arc = ioc.empty_archive(cap, x0, u0, x0)
+    arc = arc._replace(x=jnp.full_like(arc.x, jnp.nan), u=jnp.full_like(arc.u, jnp.nan))
+    nd = 6
+    demos = ioc.append(ioc.empty_archive(nd, x0, u0, x0), _randn(22, (nd, T, dX)), _randn(23, (nd, T, dU)),
+                       _randn(22, (nd, T, dX)))
+    demos = demos._replace(valid=demos.valid.at[jnp.array([1, 4])].set(False),
+                           x=demos.x.at[4].set(jnp.nan))
+    demos = ioc.refresh_log_q(demos, props, counts)  # under the first mixture
+    for it in range(4):  # 16 trajectories into 10 slots: wraps in the third append
+        slots = [2 + Mp * it, 3 + Mp * it] if it < 3 else [8, 20]  # slot 20: out of range, ignored
+        props, counts = add(props, counts, [s for s in slots if s < Pcap])
+        xs, us = _randn(30 + it, (n, T, dX)), _randn(40 + it, (n, T, dU))
+        arc = ioc.append(arc, xs, us, xs)
+        new = jnp.asarray(slots, jnp.int32)
+        got, want = _update_and_refresh(arc, props, counts, new, n)
+        assert all_finite_leaves(got.log_q)
+        v = np.asarray(arc.valid)
+        np.testing.assert_allclose(got.log_q[v], want.log_q[v], rtol=1e-5, atol=1e-4)
+        np.testing.assert_array_equal(np.asarray(got.log_q)[~v], 0.0)
+        arc = got
+        # demos: incremental (no new demos), full (num_new = capacity), and in blocks of 4
+        dgot, dwant = _update_and_refresh(demos, props, counts, new, 0)
+        dfull, _ = _update_and_refresh(demos, props, counts, new, nd, block_size=4)
+        dv = np.asarray(demos.valid)
+        for d in (dgot, dfull):
+            assert all_finite_leaves(d.log_q)
+            np.testing.assert_allclose(d.log_q[dv], dwant.log_q[dv], rtol=1e-5, atol=1e-4)
+            np.testing.assert_array_equal(np.asarray(d.log_q)[~dv], 0.0)
+        demos = dgot
+    assert int(arc.count) == 16 and bool(arc.valid.all())
+
+
+def all_finite_leaves(tree) -> bool:
+    return all(bool(jnp.all(jnp.isfinite(a))) for a in jax.tree.leaves(tree))
+
+
+def test_mixture_log_sum_blocks():
+    """mixture_log_sum = trajectory_log_density + log(total), in one block or several (with a
+    remainder); padding proposals ignored."""
+    T, dU, dX, P, N = 3, 2, 3, 4, 7
+    props = _random_proposals(50, P, T, dU, dX)
+    props = props._replace(cov=props.cov.at[2].set(jnp.nan))
+    counts = jnp.array([2.0, 5.0, 0.0, 1.5])
+    x, u = _randn(51, (N, T, dX)), _randn(52, (N, T, dU))
+    f = jax.jit(ioc.mixture_log_sum, static_argnames="block_size")
+    ref = jax.jit(ioc.trajectory_log_density)(x, u, props, counts) + jnp.log(jnp.sum(counts))
+    for b in (None, 1, 3, 7, 100):
+        np.testing.assert_allclose(f(x, u, props, counts, block_size=b), ref, rtol=1e-6, atol=1e-5)
+
+
+def _two_pass_terms(params, fns, d, s, mono_weight):
+    """The former ioc._ioc_terms: trajectory_cost, then quadratic_parts on the same demos."""
+    tc = jax.vmap(fns.trajectory_cost, in_axes=(None, 0, 0))
+    demo_costs = tc(params, d.obs, d.u)
+    sample_costs = tc(params, s.obs, s.u)
+    nll = ioc.loss(demo_costs, jnp.concatenate([demo_costs, sample_costs]),
+                   jnp.concatenate([d.log_q, s.log_q]))
+    cq = jax.vmap(fns.quadratic_parts, in_axes=(None, 0))(params, d.obs)
+    return nll + mono_weight * ioc.monotonic_regularizer(cq)
+
+
+def test_one_pass_loss_and_gradient_equal_two_passes():
+    demos, samples, params = _toy_problem()
+    dv, sv = _valid_batch(demos), _valid_batch(samples)
+    # the cost's per-step parts from one pass
+    steps, quad = jax.jit(_FNS.trajectory_parts)(params, dv.obs[0], dv.u[0])
+    np.testing.assert_allclose(steps, jax.jit(_FNS.step_costs)(params, dv.obs[0], dv.u[0]), rtol=1e-6)
+    np.testing.assert_allclose(quad, jax.jit(_FNS.quadratic_parts)(params, dv.obs[0]), rtol=1e-6)
+    one = jax.jit(jax.value_and_grad(functools.partial(ioc.ioc_loss, cost_fns=_FNS, mono_weight=100.0)))
+    two = jax.jit(jax.value_and_grad(functools.partial(_two_pass_terms, fns=_FNS, mono_weight=100.0)))
+    (v1, g1), (v2, g2) = one(params, demos=dv, samples=sv), two(params, d=dv, s=sv)
+    assert float(v1) > float(jax.jit(ioc.ioc_loss, static_argnums=(1, 4))(params, _FNS, dv, sv, 0.0)) + 1.0
+    np.testing.assert_allclose(v1, v2, rtol=1e-6)
+    for a, b in zip(jax.tree.leaves(g1), jax.tree.leaves(g2)):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6 * float(np.max(np.abs(b))))

@@ -256,8 +256,32 @@ def test_reward_update_lowers_the_ioc_loss(run, steps):
         after = full_archive_loss(algo, st["rewarded"].cost_params, st["rewarded"])
         assert np.isfinite(before) and np.isfinite(after)
         assert after < before, (i, before, after)
-        # the refreshed log q of the archive is the mixture density of all proposals so far
-        lq = _archive_terms(algo.fns, st["rewarded"].cost_params, st["rewarded"])[3]
-        valid = np.asarray(st["rewarded"].samples.valid)
-        np.testing.assert_allclose(np.asarray(st["rewarded"].samples.log_q)[valid], np.asarray(lq)[valid],
-                                   rtol=1e-5)
+        # the (incrementally) updated log q of the archives is the mixture density of all
+        # proposals so far: the full recomputation's values
+        terms = _archive_terms(algo.fns, st["rewarded"].cost_params, st["rewarded"])
+        for arc, lq in ((st["rewarded"].samples, terms[3]), (st["rewarded"].demos, terms[2])):
+            valid = np.asarray(arc.valid)
+            np.testing.assert_allclose(np.asarray(arc.log_q)[valid], np.asarray(lq)[valid], rtol=1e-5)
+            np.testing.assert_array_equal(np.asarray(arc.log_q)[~valid], 0.0)
+
+
+def test_uniform_importance_weights(run, steps, demos, poisoned):
+    """importance_weights="uniform": log q stays 0 for every trajectory (the partition function
+    is an unweighted mean over demos and samples), and the update still lowers that loss."""
+    algo = s3g.S3G(poisoned, S3G_CFG, dataclasses.replace(IOC_CFG, importance_weights="uniform"), demos)
+    appended = steps[0]["appended"]
+    rewarded, _ = jax.jit(algo.reward_update)(appended, jax.random.PRNGKey(5))
+    np.testing.assert_array_equal(np.asarray(rewarded.samples.log_q), 0.0)
+    np.testing.assert_array_equal(np.asarray(rewarded.demos.log_q), 0.0)
+
+    def uniform_loss(params):
+        dv, sv = np.asarray(appended.demos.valid), np.asarray(appended.samples.valid)
+        cd, cs, _, _, quad = (np.asarray(a, np.float64) for a in _archive_terms(algo.fns, params, rewarded))
+        z = -np.concatenate([cd[dv], cs[sv]])
+        slope = quad[dv][:, 2:] - quad[dv][:, 1:-1]
+        mono = np.mean(np.sum(0.5 * np.maximum(slope + 1.0, 0.0) ** 2, axis=1)) * IOC_CFG.demo_batch_size
+        return np.mean(cd[dv]) + np.log(np.mean(np.exp(z - z.max()))) + z.max() + IOC_CFG.mono_weight * mono
+
+    assert uniform_loss(rewarded.cost_params) < uniform_loss(appended.cost_params)
+    with pytest.raises(ValueError, match="importance_weights"):
+        dataclasses.replace(IOC_CFG, importance_weights="bogus").validate()

@@ -38,6 +38,9 @@ from s3g_jax.types import LinearGaussianPolicy, NetworkPolicy, Trajectories
 Array = jax.Array
 
 
+IMPORTANCE_WEIGHTS = ("mixture", "uniform")
+
+
 @dataclasses.dataclass(frozen=True)
 class IOCConfig:
     """The reward update (reference 4.11): network, minibatches, steps per iteration."""
@@ -51,6 +54,13 @@ class IOCConfig:
     feature_dim: int = 42
     wu: float = 1e-3  # fixed action weight of the learned cost
     seed: int = 1
+    # How the partition function's importance weights are formed (docs/fidelity.md, reward):
+    # "mixture": 1 / q(tau) under the count-weighted mixture of every proposal (the paper, Eq. 3);
+    # "uniform": q constant (an unweighted mean of exp(-C) over D_samp, demos included), which
+    # is what the original code's indexing effectively did for policy samples from its third
+    # iteration on. Long horizons (T = 200) make the mixture weights degenerate (one sample
+    # carries nearly all the weight), see docs/fidelity.md.
+    importance_weights: str = "mixture"
 
     def validate(self) -> "IOCConfig":
         for f in ("iterations", "demo_batch_size", "sample_batch_size"):
@@ -60,6 +70,9 @@ class IOCConfig:
             raise ValueError(f"config field 'learning_rate': must be > 0 (got {self.learning_rate!r})")
         if self.mono_weight < 0 or self.wu < 0:
             raise ValueError("config fields 'mono_weight' and 'wu' must be >= 0")
+        if self.importance_weights not in IMPORTANCE_WEIGHTS:
+            raise ValueError(f"config field 'importance_weights': must be one of {IMPORTANCE_WEIGHTS} "
+                             f"(got {self.importance_weights!r})")
         return self
 
 
@@ -215,10 +228,22 @@ class S3G:
                                      proposals, counts, jnp.asarray(Kd, jnp.int32)))
 
     def reward_update(self, state: S3GState, key: Array) -> Tuple[S3GState, dict]:
-        """Eq. 3: refresh log q of every archived trajectory, then the Adam steps."""
+        """Eq. 3: bring log q of every archived trajectory up to date, then the Adam steps.
+
+        Expects ``state`` right after one iteration's append (the M newest proposal slots and
+        the M N newest samples are new since the last call, as in ``iteration``): log q is
+        updated incrementally (``ioc.update_log_q``; equal to ``ioc.refresh_log_q`` to float32
+        rounding), the few demos are re-evaluated under every proposal.
+        """
         c = self.ioc_config
-        samples = ioc.refresh_log_q(state.samples, state.proposals, state.proposal_counts)
-        demos = ioc.refresh_log_q(state.demos, state.proposals, state.proposal_counts)
+        if c.importance_weights == "mixture":
+            M, N = self.algo.M, self.algo.config.num_samples
+            new = state.num_proposals - M + jnp.arange(M, dtype=jnp.int32)
+            samples = ioc.update_log_q(state.samples, state.proposals, state.proposal_counts, new, M * N)
+            demos = ioc.update_log_q(state.demos, state.proposals, state.proposal_counts, new,
+                                     state.demos.valid.shape[0])
+        else:  # "uniform": log q = 0 for every trajectory
+            samples, demos = state.samples, state.demos
         params, opt_state, m = ioc.ioc_update(
             state.cost_params, state.cost_opt_state, self.optimizer, self.fns, demos, samples, key,
             c.iterations, c.demo_batch_size, c.sample_batch_size, c.mono_weight)

@@ -22,6 +22,7 @@ a trained ConvPolicy (:func:`init_trunk_from_policy`) and fine-tunes it only whe
 
 Functions over parameters come from :func:`make_cost_fns` (a hashable :class:`CostFns`):
 ``step_cost(params, o, u)``, ``quadratic_part(params, o)``, ``trajectory_cost(params, o, u)``,
+``trajectory_parts(params, o, u)`` (per-step costs and quadratic parts from one pass),
 ``features(params, o)``; ``params`` are the module's flax variables.
 """
 
@@ -115,6 +116,10 @@ class CostNet(nn.Module):
     def quadratic(self, o: Array) -> Array:
         return self.quad(self.phi(o))
 
+    def parts(self, o: Array, u: Array) -> tuple[Array, Array]:
+        """(||A phi(o) + b||^2, sum_j wu_j u_j^2): c(o, u) is their sum."""
+        return self.quadratic(o), _action_cost(self.wu, u)
+
     def __call__(self, o: Array, u: Array) -> Array:
         return self.quadratic(o) + _action_cost(self.wu, u)
 
@@ -153,6 +158,10 @@ class VisionCostNet(nn.Module):
 
     def quadratic(self, o: dict) -> Array:
         return self.quad(self.features(o))
+
+    def parts(self, o: dict, u: Array) -> tuple[Array, Array]:
+        """(||A phi(o) + b||^2, sum_j wu_j u_j^2): c(o, u) is their sum."""
+        return self.quadratic(o), _action_cost(self.wu, u)
 
     def __call__(self, o: dict, u: Array) -> Array:
         return self.quadratic(o) + _action_cost(self.wu, u)
@@ -207,6 +216,16 @@ class CostFns:
     def trajectory_cost(self, params: PyTree, o: PyTree, u: Array) -> Array:
         """C(tau) = sum_t c(o_t, u_t) (no 0.5): o [T, ...], u [T, dU] -> scalar."""
         return jnp.sum(self.step_costs(params, o, u))
+
+    def trajectory_parts(self, params: PyTree, o: PyTree, u: Array) -> tuple[Array, Array]:
+        """(step_costs, quadratic_parts) of one trajectory, o [T, ...], u [T, dU] -> ([T], [T]),
+        from ONE network pass per step where the module has a ``parts`` method (``CostNet``,
+        ``VisionCostNet``: c = quadratic part + action term); two passes otherwise."""
+        if not hasattr(type(self.module), "parts"):
+            return self.step_costs(params, o, u), self.quadratic_parts(params, o)
+        step = lambda oo, uu: self.module.apply(params, oo, uu, method=type(self.module).parts)
+        q, a = jax.vmap(step)(o, u)
+        return q + a, q
 
 
 def make_cost_fns(module: nn.Module) -> CostFns:

@@ -14,6 +14,10 @@ Dynamics terms cancel between numerator and denominator and are left out.
 Samples live in a fixed-capacity :class:`SampleArchive` (ring buffer with a validity
 mask), so the whole update is one compiled function; minibatches are drawn with
 replacement by PRNG key from the valid entries only.
+
+The mixture only gains components, so log q need not be recomputed from scratch:
+:func:`update_log_q` adds the new proposals to every stored value and evaluates the new
+trajectories under all proposals (:func:`refresh_log_q` is the full recomputation).
 """
 
 from __future__ import annotations
@@ -41,17 +45,38 @@ _LOG_2PI = 1.8378770664093453
 # ----------------------------------------------------------------------------------------
 
 
+def _loglik_from_factor(x: Array, u: Array, K: Array, k: Array, L: Array, logdet: Array) -> Array:
+    """sum_t log N(u_t | K_t x_t + k_t, L_t L_t^T) for one trajectory and one controller.
+
+    x: [T, dX], u: [T, dU], K: [T, dU, dX], k: [T, dU], L: [T, dU, dU] (lower Cholesky
+    factors of the covariances), logdet: [T] (their log determinants) -> scalar.
+    """
+    dU = u.shape[-1]
+    r = u - jnp.einsum("tux,tx->tu", K, x) - k
+    z = linalg.solve_lower(L, r)
+    return jnp.sum(-0.5 * jnp.sum(z * z, axis=-1) - 0.5 * logdet - 0.5 * dU * _LOG_2PI)
+
+
 def _gaussian_action_loglik(x: Array, u: Array, K: Array, k: Array, cov: Array) -> Array:
     """sum_t log N(u_t | K_t x_t + k_t, cov_t) for one trajectory and one controller.
 
     x: [T, dX], u: [T, dU], K: [T, dU, dX], k: [T, dU], cov: [T, dU, dU] -> scalar.
     """
-    dU = u.shape[-1]
-    r = u - jnp.einsum("tux,tx->tu", K, x) - k
     L = linalg.cholesky(cov)
-    z = linalg.solve_lower(L, r)
-    logdet = linalg.logdet_from_cholesky(L)
-    return jnp.sum(-0.5 * jnp.sum(z * z, axis=-1) - 0.5 * logdet - 0.5 * dU * _LOG_2PI)
+    return _loglik_from_factor(x, u, K, k, L, linalg.logdet_from_cholesky(L))
+
+
+def _masked_proposals(proposals: LinearGaussianPolicy, proposal_counts: Array):
+    """Padding entries (count 0) replaced by a harmless controller, and log counts (-inf there)."""
+    dU = proposals.k.shape[-1]
+    counts = jnp.asarray(proposal_counts, jnp.float32)
+    used = counts > 0
+    Ks = jnp.where(used[:, None, None, None], proposals.K, 0.0)
+    ks = jnp.where(used[:, None, None], proposals.k, 0.0)
+    eye = jnp.eye(dU, dtype=jnp.float32)
+    covs = jnp.where(used[:, None, None, None], proposals.cov, eye)
+    log_c = jnp.where(used, jnp.log(jnp.where(used, counts, 1.0)), -jnp.inf)
+    return Ks, ks, covs, log_c
 
 
 def trajectory_log_density(x: Array, u: Array, proposals: LinearGaussianPolicy,
@@ -98,6 +123,61 @@ def trajectory_log_density(x: Array, u: Array, proposals: LinearGaussianPolicy,
         jax.vmap(_gaussian_action_loglik, in_axes=(0, 0, None, None, None)),  # over samples
         in_axes=(None, None, 0, 0, 0))(x, u, Ks, ks, covs)  # [P, N]
     return jax.nn.logsumexp(log_w[:, None] + per_prop, axis=0)
+
+
+# Default memory bound of :func:`mixture_log_sum`: trajectories are evaluated in blocks of
+# at most this many (proposal, trajectory, step, action) elements per intermediate array
+# (2^22 float32 = 16 MiB).
+LOG_Q_BLOCK_ELEMENTS = 1 << 22
+
+
+def mixture_log_sum(x: Array, u: Array, proposals: LinearGaussianPolicy, proposal_counts: Array,
+                    block_size: int | None = None) -> Array:
+    """Unnormalised mixture log density of each trajectory:
+
+      logsumexp_k [ log counts_k + sum_t log N(u_t | K_kt x_t + k_kt, S_kt) ]
+        = log q(tau) + log sum_k counts_k     (see :func:`trajectory_log_density`).
+
+    Entries with count 0 contribute nothing (their parameters are never read); with no
+    entry used the result is -inf. The trajectories are evaluated in blocks of
+    ``block_size`` (``lax.map``), by default the largest block whose intermediates hold at
+    most :data:`LOG_Q_BLOCK_ELEMENTS` elements (at least one trajectory per block), so
+    memory does not grow with the number of trajectories.
+
+    Args:
+      x: [N, T, dX]; u: [N, T, dU]; proposals: [P, T, ...]; proposal_counts: [P] (>= 0).
+      block_size: trajectories per block (static), or None.
+    Returns:
+      [N].
+    """
+    chex.assert_rank([x, u, proposals.K, proposals.k, proposals.cov, proposal_counts],
+                     [3, 3, 4, 3, 4, 1])
+    N, T, dX = x.shape
+    dU = u.shape[-1]
+    P = proposals.K.shape[0]
+    chex.assert_shape(u, (N, T, dU))
+    chex.assert_shape(proposals.K, (P, T, dU, dX))
+    chex.assert_shape(proposals.k, (P, T, dU))
+    chex.assert_shape(proposals.cov, (P, T, dU, dU))
+    chex.assert_shape(proposal_counts, (P,))
+    if N == 0:
+        return jnp.zeros((0,), jnp.float32)
+    Ks, ks, covs, log_c = _masked_proposals(proposals, proposal_counts)
+    # One factorisation per proposal step, shared by every block.
+    L = linalg.cholesky(covs)
+    logdet = linalg.logdet_from_cholesky(L)
+
+    def one(xu):
+        xn, un = xu
+        ll = jax.vmap(_loglik_from_factor, in_axes=(None, None, 0, 0, 0, 0))(xn, un, Ks, ks, L, logdet)
+        return jax.nn.logsumexp(log_c + ll)
+
+    if block_size is None:
+        block_size = LOG_Q_BLOCK_ELEMENTS // max(1, P * T * dU)
+    block_size = max(1, int(block_size))
+    if block_size >= N:
+        return jax.vmap(one)((x, u))
+    return jax.lax.map(one, (x, u), batch_size=block_size)
 
 
 # ----------------------------------------------------------------------------------------
@@ -155,13 +235,14 @@ class IOCBatch(NamedTuple):
 
 def _ioc_terms(cost_params: PyTree, cost_fns: CostFns, demos: IOCBatch, samples: IOCBatch,
                mono_weight: float):
-    tc = jax.vmap(cost_fns.trajectory_cost, in_axes=(None, 0, 0))
-    demo_costs = tc(cost_params, demos.obs, demos.u)
-    sample_costs = tc(cost_params, samples.obs, samples.u)
+    # One network pass over the demos gives both their costs and the regulariser's
+    # quadratic parts (cost_net.CostFns.trajectory_parts).
+    demo_steps, cq = jax.vmap(cost_fns.trajectory_parts, in_axes=(None, 0, 0))(cost_params, demos.obs, demos.u)
+    demo_costs = jnp.sum(demo_steps, axis=-1)
+    sample_costs = jax.vmap(cost_fns.trajectory_cost, in_axes=(None, 0, 0))(cost_params, samples.obs, samples.u)
     part_costs = jnp.concatenate([demo_costs, sample_costs])
     part_log_q = jnp.concatenate([demos.log_q, samples.log_q])
     nll = loss(demo_costs, part_costs, part_log_q)
-    cq = jax.vmap(cost_fns.quadratic_parts, in_axes=(None, 0))(cost_params, demos.obs)
     mono = monotonic_regularizer(cq)
     total = nll + mono_weight * mono
     return total, {"loss": total, "nll": nll, "mono": mono,
@@ -242,10 +323,69 @@ def refresh_log_q(archive: SampleArchive, proposals: LinearGaussianPolicy,
     """Recompute log q of every entry under the current proposal mixture.
 
     The mixture grows with every iteration, so stored log q values go stale; call this
-    before :func:`ioc_update`. Invalid entries get log q = 0.
+    before :func:`ioc_update`. Invalid entries get log q = 0. This is the reference full
+    recomputation (every proposal slot against every archive slot); :func:`update_log_q`
+    gives the same values incrementally.
     """
     lq = trajectory_log_density(archive.x, archive.u, proposals, proposal_counts)
     return archive._replace(log_q=jnp.where(archive.valid, lq, 0.0))
+
+
+def update_log_q(archive: SampleArchive, proposals: LinearGaussianPolicy, proposal_counts: Array,
+                 new_proposals: Array, num_new: int, block_size: int | None = None) -> SampleArchive:
+    """:func:`refresh_log_q` done incrementally, for a mixture that only gains components.
+
+    The stored log q of an entry carries its unnormalised mixture sum
+    (:func:`mixture_log_sum`): lse_old = log q_old + log(total_old). The proposal slots
+    ``new_proposals`` were added since the stored values were computed (their counts were 0,
+    no other count changed), and the last ``num_new`` trajectories appended since then have
+    no valid log q yet. So
+
+      old entries:  log q = logaddexp(lse_old, mixture_log_sum(tau, new proposals)) - log(total)
+      new entries:  log q = mixture_log_sum(tau, all proposals) - log(total)
+
+    which equals the full recomputation to float32 rounding, for O((cap M + P num_new) T)
+    density evaluations instead of O(cap P T). With ``num_new`` = capacity every entry is
+    recomputed from scratch (no stored value is read). Invalid entries get log q = 0.
+
+    Precondition: the stored log q of every valid entry that is not among the last
+    ``num_new`` appended is its log density under the mixture without ``new_proposals``
+    (e.g. the previous :func:`refresh_log_q` or :func:`update_log_q` output). Calling it twice
+    for the same new proposals counts them twice.
+
+    Args:
+      archive: SampleArchive [cap, ...].
+      proposals, proposal_counts: the whole proposal archive [P, ...] and its counts [P], the
+        new proposals' counts included (> 0 for them; 0 marks padding).
+      new_proposals: [Mp] int, distinct slots of the proposals added since the last update
+        (slots outside [0, P) are ignored).
+      num_new: trajectories appended since the last update (static, 0 <= num_new <= cap).
+      block_size: trajectories per block of :func:`mixture_log_sum` (static), or None.
+    """
+    cap = archive.valid.shape[0]
+    if not 0 <= num_new <= cap:
+        raise ValueError(f"num_new={num_new} must lie in [0, {cap}] (the archive's capacity)")
+    counts = jnp.asarray(proposal_counts, jnp.float32)
+    new_proposals = jnp.asarray(new_proposals, jnp.int32)
+    chex.assert_rank(new_proposals, 1)
+    log_total = jnp.log(jnp.sum(counts))
+    log_q = archive.log_q
+    if num_new < cap:
+        # (a) the new proposals against every entry, added to the stored sums
+        is_new = jnp.zeros(counts.shape, bool).at[new_proposals].set(True, mode="drop")
+        total_old = jnp.sum(jnp.where(is_new, 0.0, counts))
+        new_props = jax.tree.map(lambda a: a.at[new_proposals].get(mode="fill", fill_value=0.0), proposals)
+        new_counts = counts.at[new_proposals].get(mode="fill", fill_value=0.0)
+        added = mixture_log_sum(archive.x, archive.u, new_props, new_counts, block_size)
+        lse_old = jnp.where(total_old > 0, log_q + jnp.log(jnp.where(total_old > 0, total_old, 1.0)),
+                            -jnp.inf)
+        log_q = jnp.logaddexp(lse_old, added) - log_total
+    if num_new > 0:
+        # (b) every proposal against the new entries (the last num_new appended)
+        idx = (archive.count - num_new + jnp.arange(num_new, dtype=jnp.int32)) % cap
+        full = mixture_log_sum(archive.x[idx], archive.u[idx], proposals, counts, block_size) - log_total
+        log_q = log_q.at[idx].set(full)
+    return archive._replace(log_q=jnp.where(archive.valid, log_q, 0.0))
 
 
 def sample_indices(key: Array, valid: Array, n: int) -> Array:
