@@ -276,6 +276,29 @@ def stages_section(run: Run, p, budget, cap_s, keep):
     guarded(run, f"stages M={M}", budget, cap_s, 60.0, one)
 
 
+def table1_section(run: Run, tasks: List[str], seeds: int, out: str, quick: bool = False) -> None:
+    """The paper's Table 1 for ``tasks`` (every method, ``seeds`` seeds, MJX on this device):
+    wall time per task; the table, its JSON and Figure 3 go to ``out``/table1. Run directories
+    (checkpoints) stay in a temporary folder."""
+    import tempfile
+
+    import experiments.table1 as t1
+
+    runs = tempfile.mkdtemp(prefix="s3g_table1_")
+    for task in tasks:
+        t0 = time.perf_counter()
+        try:
+            t1.main([task], seeds, os.path.join(out, "table1", task), runs_dir=runs, backend="mjx", quick=quick)
+        except Exception as e:  # noqa: BLE001
+            run.error(f"table1 {task}", e)
+            continue
+        row = {"section": "table1", "task": task, "seeds": seeds, "wall_s": time.perf_counter() - t0}
+        with open(os.path.join(out, "table1", task, "table1.json")) as f:
+            row["summary"] = json.load(f)["summary"].get(task)
+        run.add("table1", row)
+        print(f"  table1 {task:<13} {seeds} seeds  {row['wall_s'] / 60:.1f} min", flush=True)
+
+
 # ---------------------------------------------------------------------- report
 def markdown(doc: Dict[str, Any], files: Dict[str, List[Dict[str, Any]]]) -> str:
     out = []
@@ -339,6 +362,10 @@ def main(argv=None):
     ap.add_argument("--shares", nargs="+", type=float,
                     help="budget shares of env, iteration, functions, stages (default "
                          f"{' '.join(str(v) for v in SHARES.values())})")
+    ap.add_argument("--table1", nargs="+", metavar="TASK", help="also run Table 1 for these tasks (after the sections)")
+    ap.add_argument("--table1-seeds", type=int, default=3)
+    ap.add_argument("--table1-budget", type=float, default=0.0,
+                    help="extra seconds the watchdog allows for --table1")
     ap.add_argument("--report", metavar="DIR", help="only rebuild the README table from DIR's files")
     ap.add_argument("--no-readme", action="store_true")
     args = ap.parse_args(argv)
@@ -367,12 +394,12 @@ def main(argv=None):
     budget = common.Budget(args.budget)
 
     def watchdog():
-        print(f"\n# watchdog: {args.budget + WATCHDOG_S:.0f} s passed, stopping with what was measured", flush=True)
+        print(f"\n# watchdog: {args.budget + args.table1_budget + WATCHDOG_S:.0f} s passed, stopping with what was measured", flush=True)
         run.doc["watchdog"] = True
         run.flush()
         os._exit(3)
 
-    timer = threading.Timer(args.budget + WATCHDOG_S, watchdog)
+    timer = threading.Timer(args.budget + args.table1_budget + WATCHDOG_S, watchdog)
     timer.daemon = True
     timer.start()
     caps, acc = {}, 0.0
@@ -388,6 +415,11 @@ def main(argv=None):
         functions_section(run, p, budget, caps["functions"])
     if "stages" in args.sections:
         stages_section(run, p, budget, caps["stages"], keep)
+    if args.table1:
+        from s3g_jax import cache
+
+        cache.enable()
+        table1_section(run, args.table1, args.table1_seeds, args.out, quick=args.smoke)
     timer.cancel()
     run.doc["machine"] = common.finish_info(run.doc["machine"])
     run.doc["total_s"] = budget.elapsed()

@@ -10,9 +10,10 @@ One iteration:
   6. append the samples to D_samp (a fixed-capacity archive), and the controller that
      produced them (the LG controller, or the network's local linearisation) to the
      proposal archive, weighted by the number of samples it produced;
-  7. update the learned reward by Eq. 3: refresh every archived trajectory's log q
-     under the mixture of all proposals (the demonstrations' included), then a fixed
-     number of Adam steps on the importance-sampled max-ent IRL loss;
+  7. update the learned reward by Eq. 3: bring every archived trajectory's log q up to
+     date under the mixture of all proposals (the demonstrations' included; incrementally:
+     only the new proposals and the new samples are evaluated), then a fixed number of
+     Adam steps on the importance-sampled max-ent IRL loss;
   8. update the policy by MDGPS with the learned reward (Eq. 4).
 
 The information barrier: nothing here receives the task's true cost. Samples in the
