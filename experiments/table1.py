@@ -45,11 +45,19 @@ def _header(cols):
             "|---|" + "".join("---|---|" if m in METHODS else "---|" for m in cols)]
 
 
+def seeds_of(result_of):
+    """The RL policy's seeds of a task row (every other method builds on them)."""
+    r = result_of("rl")
+    return [] if r is None else list(range(len(r.get("per_seed", []))))
+
+
 def _cells(task_name, cols, result_of):
     cells = []
     for m in cols:
         r = result_of(m)
-        cells.append("-" if r is None else f"{r['mean']:.0f} ± {r['std']:.0f}%")
+        n = None if r is None else len(r.get("per_seed", []))
+        note = "" if r is None or n is None or n == len(seeds_of(result_of)) else f" ({n} seed{'s' if n > 1 else ''})"
+        cells.append("-" if r is None else f"{r['mean']:.0f} ± {r['std']:.0f}%{note}")
         if m in METHODS:
             cells.append(f"{PAPER[task_name][METHODS.index(m)]}%")
     return cells
@@ -120,7 +128,7 @@ def write_outputs(all_results, out_dir, seeds, wall):
                 continue
             per_seed = [100 * float(np.mean(r["test"])) for r in results[m]]
             summary[task_name][m] = {"mean": float(np.mean(per_seed)), "std": float(np.std(per_seed)),
-                                     "per_seed": per_seed}
+                                     "per_seed": per_seed, "seeds": [r.get("seed") for r in results[m]]}
         rows.append(f"| {task_name} | " + " | ".join(_cells(task_name, cols, summary[task_name].get)) + " |")
         plot_figure3(task_name, config, results, os.path.join(out_dir, f"figure3_{task_name}.png"))
     text = [
@@ -132,12 +140,14 @@ def write_outputs(all_results, out_dir, seeds, wall):
         "",
         *rows,
         "",
-        f"Wall time of the whole run: {wall / 60:.1f} min on {_machine()}.",
+        (f"Wall time of the whole run: {wall / 60:.1f} min on {_machine()}." if wall is not None
+         else "Collected from finished run directories (`--collect`)."),
     ]
     with open(os.path.join(out_dir, "table1.md"), "w") as f:
         f.write("\n".join(text) + "\n")
     with open(os.path.join(out_dir, "table1.json"), "w") as f:
-        json.dump({"seeds": list(seeds), "summary": summary, "wall_seconds": wall, "machine": _machine()}, f,
+        json.dump({"seeds": list(seeds), "summary": summary, "wall_seconds": wall,
+                   "machine": _machine() if wall is not None else None}, f,
                   indent=1)
     print("\n".join(text))
 
@@ -199,6 +209,32 @@ def main(tasks=None, seeds=3, out_dir="docs/results", methods=None, quick=False,
         write_outputs(all_results, out_dir, seeds, time.perf_counter() - t0)
 
 
+def collect(runs_dir, out_dir, tasks=None):
+    """The table and Figure 3 from finished run directories (``RUNS/TASK/seedN/METHOD/eval.json``),
+    without training: every method with the seeds it has (a cell says when it has fewer seeds
+    than the task's RL policy)."""
+    all_results, seeds_seen = {}, set()
+    for task_name in tasks or experiments.TASKS:
+        tdir = os.path.join(runs_dir, task_name)
+        if not os.path.isdir(tdir):
+            continue
+        results = {}
+        for sd in sorted(os.listdir(tdir)):
+            if not sd.startswith("seed"):
+                continue
+            for m in _columns(set(VARIANTS)):
+                f = os.path.join(tdir, sd, m, "eval.json")
+                if os.path.exists(f):
+                    with open(f) as fh:
+                        results.setdefault(m, []).append(json.load(fh))
+                    seeds_seen.add(int(sd[4:]))
+        if results:
+            all_results[task_name] = (experiments.get(task_name), results, {})
+    if not all_results:
+        raise SystemExit(f"no finished runs under {runs_dir}")
+    write_outputs(all_results, out_dir, sorted(seeds_seen), None)
+
+
 def merge(paths, out_dir):
     """Join the table1.json files of separate runs (e.g. one task per machine call) into one table."""
     summary, seeds, wall, machine = {}, None, 0.0, None
@@ -237,9 +273,13 @@ if __name__ == "__main__":
     p.add_argument("--quick", action="store_true")
     p.add_argument("--backend", choices=("mjx", "native"), help="physics backend of every run")
     p.add_argument("--merge", nargs="*", help="join these table1.json files into --out instead of running")
+    p.add_argument("--collect", metavar="RUNS", help="build the table from the finished runs in RUNS, no training")
     a = p.parse_args()
     if a.merge:
         merge(a.merge, a.out)
+        raise SystemExit(0)
+    if a.collect:
+        collect(a.collect, a.out, a.tasks)
         raise SystemExit(0)
     from s3g_jax import cache
 
