@@ -128,3 +128,71 @@ def test_distill_loss_and_weight_decay_and_frozen():
     np.testing.assert_allclose(vm_metrics["loss"][1], single_metrics["loss"], rtol=1e-5)
     np.testing.assert_allclose(vm.net["params"]["out"]["kernel"][1],
                                single.net["params"]["out"]["kernel"], rtol=1e-4, atol=1e-6)
+
+
+def _shared_image_problem(B=12, K=3, dO=4, dU=2):
+    """A tiny conv policy and B rows that share K images (row b sees image index[b])."""
+    mod = networks.ConvPolicy(out_dim=dU, hidden=(6,), num_filters=(3, 3), init_std=0.3)
+    rng = np.random.default_rng(11)
+    images = jnp.asarray(rng.integers(0, 256, size=(K, 8, 10, 3)), jnp.uint8)
+    index = jnp.asarray(rng.integers(0, K, size=B), jnp.int32)
+    state = _randn(12, (B, dO))
+    mean = _randn(13, (B, dU))
+    A = _randn(14, (B, dU, dU))
+    prec = A @ jnp.swapaxes(A, 1, 2) + jnp.eye(dU)
+    params = jax.jit(networks.init_policy, static_argnums=0)(
+        mod, jax.random.key(15), {"image": images[0], "state": state[0]})
+    params = params._replace(obs_norm=networks.fit_obs_normalizer(state))
+    fns = (networks.make_policy_apply(mod), networks.make_features_fn(mod), networks.make_head_fn(mod))
+    return params, fns, images, index, state, mean, prec
+
+
+def test_shared_image_loss_and_gradient_equal_the_full_network():
+    """The trunk once per image + the head per row: same loss and gradient (conv weights
+    included) as the full network on every row's own copy of its image."""
+    params, (apply, feats, head), images, index, state, mean, prec = _shared_image_problem()
+    rows_obs = {"state": state, "image": images[index]}
+
+    @jax.jit
+    def grads(p):
+        full = jax.value_and_grad(D.distill_loss, has_aux=True)(p, apply, rows_obs, mean, prec, 0.01)
+        shared = jax.value_and_grad(D.shared_image_loss, has_aux=True)(
+            p, feats, head, images, index, state, mean, prec, 0.01)
+        return full, shared
+
+    ((l_full, d_full), g_full), ((l_sh, d_sh), g_sh) = grads(params)
+    np.testing.assert_allclose(l_sh, l_full, rtol=1e-6)
+    np.testing.assert_allclose(d_sh, d_full, rtol=1e-6)
+    conv1 = g_full.net["params"]["trunk"]["conv1"]["kernel"]
+    assert float(jnp.abs(conv1).max()) > 0  # the gradient reaches the conv
+    for (path, a), b in zip(jax.tree_util.tree_flatten_with_path(g_sh)[0], jax.tree.leaves(g_full)):
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6 * float(jnp.abs(b).max()) + 1e-9,
+                                   err_msg=jax.tree_util.keystr(path))
+
+
+def test_distill_shared_images_equals_distill_through_the_full_network():
+    """Same minibatches and updates as distill() on per-row observations; with
+    freeze_features the trunk is untouched and the head trains as with the trunk masked."""
+    params, (apply, feats, head), images, index, state, mean, prec = _shared_image_problem()
+    rows_obs = {"state": state, "image": images[index]}
+    opt = D.default_optimizer(1e-2)
+    key = jax.random.key(16)
+
+    @functools.partial(jax.jit, static_argnums=0)
+    def both(freeze, p):
+        mask = networks.trainable_mask(p, frozen=("trunk",) if freeze else ())
+        full = D.distill(p, opt.init(p), opt, apply, rows_obs, mean, prec, key, num_steps=4,
+                         batch_size=5, trainable=mask)
+        shared = D.distill_shared_images(p, opt.init(p), opt, feats, head, images, index, state, mean,
+                                         prec, key, num_steps=4, batch_size=5, trainable=mask,
+                                         freeze_features=freeze)
+        return full, shared
+
+    for freeze in (False, True):
+        (p_full, _, m_full), (p_sh, _, m_sh) = both(freeze, params)
+        np.testing.assert_allclose(m_sh["loss"], m_full["loss"], rtol=1e-5)
+        for a, b in zip(jax.tree.leaves(p_sh), jax.tree.leaves(p_full)):
+            np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6)
+        trunk = lambda p: p.net["params"]["trunk"]["conv2"]["kernel"]
+        moved = not np.array_equal(np.asarray(trunk(p_sh)), np.asarray(trunk(params)))
+        assert moved != freeze

@@ -107,3 +107,31 @@ def test_linearize_jacobian_linear_and_mlp():
         active = (np.asarray(x[n, 0], np.float64) @ W1 + b1 > 0).astype(np.float64)
         Kfd += ((W1 * active[None, :]) @ W2).T / N
     np.testing.assert_allclose(fj.K[0], Kfd, atol=1e-5)
+
+
+def test_linearize_jacobian_head_only_equals_per_row_conv():
+    """Vision: with the image fixed, the Jacobian linearisation through the head on the
+    image's features equals the per-row one through the whole conv policy."""
+    mod = networks.ConvPolicy(out_dim=dU, hidden=(6,), num_filters=(3, 3), init_std=0.3)
+    img = jnp.asarray(np.random.default_rng(7).uniform(size=(8, 10, 3)), jnp.float32)
+    dS = 3  # the policy sees the first dS entries of the state
+    params = jax.jit(networks.init_policy, static_argnums=0)(
+        mod, jax.random.key(8), {"image": img, "state": jnp.zeros(dS)})
+    params = params._replace(obs_norm=networks.ObsNormalizer(_randn(9, (dS,)) + 2, _randn(10, (dS,))))
+    x = _randn(11, (3, 4, dX))
+    var = jnp.array([0.2, 0.4])
+    apply, feats, head = (networks.make_policy_apply(mod), networks.make_features_fn(mod),
+                          networks.make_head_fn(mod))
+
+    @jax.jit
+    def both(p, x, img):
+        old = L.linearize_jacobian(apply, p, lambda s: {"state": s[:dS], "image": img}, x, var)
+        new = L.linearize_jacobian(lambda pf, st: head(pf[0], pf[1], st), (p, feats(p, img)),
+                                   lambda s: s[:dS], x, var)
+        return old, new
+
+    old, new = both(params, x, img)
+    assert float(jnp.abs(old.K).max()) > 1e-3
+    np.testing.assert_allclose(new.K, old.K, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(new.k, old.k, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(new.cov, old.cov)

@@ -202,3 +202,65 @@ def test_validate_accepts_the_experiment_configs():
         cfg = experiments.get(name)
         assert cfg.validate() is cfg
     assert RL_CFG.validate() is RL_CFG
+
+
+def test_vision_iteration_runs_and_shares_the_conv():
+    """reacher_vision (2 labeled MDPs, 2 samples, native physics, short S-step): the iteration
+    runs with the network sampling; every sample of a condition sees the same t = 0 image; the
+    linearisation (conv once per condition, head Jacobians) equals the per-row Jacobians through
+    the whole network, and the S-step (conv once per image and step) equals distill() on the
+    per-row observations."""
+    from s3g_jax.policy import distill as distill_lib
+    from s3g_jax.policy import linearize as linearize_lib
+
+    task = envs.make("reacher_vision")
+    params = jax.tree.map(lambda a: a[:2], task.labeled())
+    cfg = dataclasses.replace(experiments.get("reacher_vision").rl, num_samples=2, dyn_max_samples=4,
+                              policy_iterations=3, backend="native")
+    algo = mdgps.MDGPS(task, params, cfg)
+    state = algo.init(jax.random.PRNGKey(0))
+    for _ in range(2):  # iteration 1 samples with the conv policy
+        state, m = algo.iteration(state)
+        m = jax.device_get(m)
+        assert bool(m["finite"]) and np.isfinite(m["true_cost"]) and np.isfinite(m["s_step_loss"])
+    _, traj = jax.jit(algo.sample)(state)
+    img = np.asarray(traj.obs["image"])
+    assert img.shape == (2, 2) + task.image_shape + (3,)
+    np.testing.assert_array_equal(img, np.broadcast_to(img[:, :1], img.shape))
+    assert not np.array_equal(img[0, 0], img[1, 0])  # the targets differ
+
+    def per_row_linearize(policy, var, traj):
+        one = lambda x, image: linearize_lib.linearize_jacobian(
+            algo.apply_fn, policy, lambda s: task.observe_x(s, image), x, var)
+        return jax.vmap(one)(traj.x, traj.obs["image"][:, 0])
+
+    lin = jax.jit(algo.linearize)(state.policy, state.policy_var, traj)
+    ref = jax.jit(per_row_linearize)(state.policy, state.policy_var, traj)
+    assert float(jnp.abs(ref.K).max()) > 1e-4
+    for a, b in zip(lin, ref):
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5 * float(jnp.abs(b).max()))
+
+    # the means the regression linearisation fits (head on the conditions' features) vs the
+    # per-row network
+    def per_row_means(policy, traj):
+        obs = jax.tree.map(lambda a: a.reshape((-1,) + a.shape[3:]), algo._rows_obs(traj))
+        return jax.vmap(algo.apply_fn, in_axes=(None, 0))(policy, obs).reshape(traj.u.shape)
+
+    means = jax.jit(algo.policy_means)(state.policy, traj)
+    ref_means = jax.jit(per_row_means)(state.policy, traj)
+    assert float(jnp.abs(ref_means).max()) > 1e-3
+    np.testing.assert_allclose(means, ref_means, rtol=1e-5, atol=1e-6 * float(jnp.abs(ref_means).max()))
+
+    def per_row_s_step(policy, opt_state, traj_lg, traj, key):
+        mean, prec = jax.vmap(distill_lib.lg_targets)(traj_lg, traj.x)
+        rows = lambda a: a.reshape((-1,) + a.shape[3:])
+        out = distill_lib.distill(policy, opt_state, algo.optimizer, algo.apply_fn,
+                                  jax.tree.map(rows, algo._rows_obs(traj)), rows(mean), rows(prec), key,
+                                  cfg.policy_iterations, cfg.policy_batch_size, cfg.policy_weight_decay)
+        return out[0]
+
+    key = jax.random.PRNGKey(3)
+    got = jax.jit(algo.s_step)(state.policy, state.opt_state, state.traj, traj, key)[0]
+    want = jax.jit(per_row_s_step)(state.policy, state.opt_state, state.traj, traj, key)
+    for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(want)):
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6)

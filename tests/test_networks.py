@@ -147,3 +147,65 @@ def test_features_track_a_bright_blob():
     np.testing.assert_allclose(f1[1::2] - y0, 0.0, atol=0.03)
     np.testing.assert_allclose(f2[1::2] - y0, 12 / 32, atol=0.03)
     np.testing.assert_allclose(f2[0::2] - x0, 0.0, atol=0.03)
+
+
+def test_conv_split_trunk_head_equals_full_apply():
+    """head(p, features(p, image), state) is the full apply (same ops: identical eagerly,
+    equal to float32 rounding when jitted and vmapped); the normaliser acts in the head."""
+    mod = networks.ConvPolicy(out_dim=2, hidden=(6,), num_filters=(3, 4), init_std=0.3)
+    rng = np.random.default_rng(3)
+    imgs = jnp.asarray(rng.integers(0, 256, size=(3, 8, 10, 3)), jnp.uint8)
+    states = _randn(4, (3, 10))
+    params = jax.jit(networks.init_policy, static_argnums=0)(
+        mod, jax.random.key(2), {"image": imgs[0], "state": states[0]})
+    params = params._replace(obs_norm=networks.ObsNormalizer(_randn(5, (10,)), _randn(6, (10,))))
+    apply, feats_fn, head = (networks.make_policy_apply(mod), networks.make_features_fn(mod),
+                             networks.make_head_fn(mod))
+    assert head == networks.make_head_fn(mod)  # hashable / equal: a static argument
+    full = apply(params, {"image": imgs[1], "state": states[1]})
+    split = head(params, feats_fn(params, imgs[1]), states[1])
+    np.testing.assert_array_equal(np.asarray(split), np.asarray(full))
+    assert float(jnp.abs(full).max()) > 1e-3  # not a vacuous comparison
+
+    @jax.jit
+    def both(p):
+        f = jax.vmap(feats_fn, in_axes=(None, 0))(p, imgs)
+        return (jax.vmap(apply, in_axes=(None, 0))(p, {"image": imgs, "state": states}),
+                jax.vmap(head, in_axes=(None, 0, 0))(p, f, states))
+
+    a, b = both(params)
+    np.testing.assert_allclose(b, a, rtol=1e-6, atol=1e-7)
+
+
+def test_conv2d_equals_flax_conv_values_and_derivatives():
+    """Conv2D = flax.linen.Conv(SAME): same parameters at init, the same values bit for bit;
+    its patch-form derivative equals lax's (reverse and forward mode) to float32 rounding."""
+    import flax.linen as nn
+
+    x = _randn(20, (2, 9, 11, 3))
+    for stride in (1, 2):
+        ref = nn.Conv(4, (5, 5), strides=(stride, stride), padding="SAME",
+                      kernel_init=nn.initializers.normal(0.3), bias_init=nn.initializers.zeros)
+        new = networks.Conv2D(4, 5, stride=stride, init_std=0.3)
+        p_ref, p_new = ref.init(jax.random.key(0), x), new.init(jax.random.key(0), x)
+        assert jax.tree.structure(p_ref) == jax.tree.structure(p_new)
+        for a, b in zip(jax.tree.leaves(p_ref), jax.tree.leaves(p_new)):
+            np.testing.assert_array_equal(a, b)
+        p = jax.tree.map(lambda a: a + 0.1, p_ref)  # a non-zero bias too
+        np.testing.assert_array_equal(np.asarray(new.apply(p, x)), np.asarray(ref.apply(p, x)))
+        np.testing.assert_array_equal(np.asarray(new.apply(p, x[0])), np.asarray(ref.apply(p, x[0])))
+
+        loss = lambda mod: lambda p, x: jnp.sum(jnp.sin(mod.apply(p, x)))
+        g_ref = jax.grad(loss(ref), argnums=(0, 1))(p, x)
+        g_new = jax.grad(loss(new), argnums=(0, 1))(p, x)
+        for a, b in zip(jax.tree.leaves(g_new), jax.tree.leaves(g_ref)):
+            np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5 * float(jnp.abs(b).max()))
+        tangents = (jax.tree.map(lambda a: jnp.full_like(a, 0.5), p), jnp.cos(x))
+        t_ref = jax.jvp(lambda p, x: ref.apply(p, x), (p, x), tangents)[1]
+        t_new = jax.jvp(lambda p, x: new.apply(p, x), (p, x), tangents)[1]
+        np.testing.assert_allclose(t_new, t_ref, rtol=1e-5, atol=1e-5 * float(jnp.abs(t_ref).max()))
+        # jitted, inside a scan (where the form of the gradient matters for speed)
+        step = jax.jit(lambda p: jax.lax.scan(
+            lambda c, _: (c, jax.grad(loss(new))(c, x)), p, None, length=2)[1])
+        for a, b in zip(jax.tree.leaves(step(p)), jax.tree.leaves(g_ref[0])):
+            np.testing.assert_allclose(a[1], b, rtol=1e-5, atol=1e-5 * float(jnp.abs(b).max()))

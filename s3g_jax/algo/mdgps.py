@@ -196,6 +196,9 @@ class MDGPS:
         if self.uses_net:
             if task.image_shape is not None:
                 self.module = networks.ConvPolicy(out_dim=task.dU)
+                # the conv trunk runs once per image, the head once per row
+                self.features_fn = networks.make_features_fn(self.module)
+                self.head_fn = networks.make_head_fn(self.module)
             else:
                 self.module = networks.MLP(hidden=tuple(c.hidden), out_dim=task.dU)
             self.apply_fn = networks.make_policy_apply(self.module)
@@ -292,18 +295,44 @@ class MDGPS:
             return jnp.zeros((self.M, 0), jnp.uint8)
         return traj.obs["image"][:, 0]
 
+    def _condition_features(self, policy_params, traj: Trajectories) -> Array:
+        """Vision: the conv features of each condition's t = 0 image, [M, F].
+
+        The reset is deterministic (``Task.reset``), so all N samples of a condition see the
+        same image (sample 0's stands for them): the trunk runs M times, not M N T times.
+        """
+        return distill_lib.image_features(policy_params, self.features_fn, self._condition_obs(traj))
+
     def linearize(self, policy_params, policy_var, traj: Trajectories) -> LinearGaussianPolicy:
         task = self.task
-        images = self._condition_obs(traj)
-        if self.config.linearization == "jacobian":
+        if self.config.linearization == "regression":
+            mean = self.policy_means(policy_params, traj)
+            return jax.vmap(lambda x, m: linearize_lib.linearize(x, m, policy_var))(traj.x, mean)
+        if task.image_shape is None:
             def one(x, image):
                 return linearize_lib.linearize_jacobian(self.apply_fn, policy_params,
                                                         lambda s: task.observe_x(s, image), x, policy_var)
-            return jax.vmap(one)(traj.x, images)
-        flat_obs = jax.tree.map(lambda a: a.reshape((-1,) + a.shape[3:]), self._rows_obs(traj))
-        mean = jax.vmap(self.apply_fn, in_axes=(None, 0))(policy_params, flat_obs)
-        mean = mean.reshape(traj.x.shape[:3] + (task.dU,))
-        return jax.vmap(lambda x, m: linearize_lib.linearize(x, m, policy_var))(traj.x, mean)
+            return jax.vmap(one)(traj.x, self._condition_obs(traj))
+        # Vision: the image does not depend on x, so d pi / dx flows through the head only; the
+        # trunk runs once per condition and the Jacobians are the head's on those features (the
+        # same fit as through the whole network on every row).
+        head = lambda pf, state: self.head_fn(pf[0], pf[1], state)
+
+        def one_vision(x, image, f):
+            return linearize_lib.linearize_jacobian(
+                head, (policy_params, f), lambda s: task.observe_x(s, image)["state"], x, policy_var)
+        return jax.vmap(one_vision)(traj.x, self._condition_obs(traj), self._condition_features(policy_params, traj))
+
+    def policy_means(self, policy_params, traj: Trajectories) -> Array:
+        """The network's mean action on every sample's observations, [M, N, T, dU] (vision: the
+        trunk once per condition, the head per row)."""
+        if self.task.image_shape is None:
+            flat_obs = jax.tree.map(lambda a: a.reshape((-1,) + a.shape[3:]), self._rows_obs(traj))
+            mean = jax.vmap(self.apply_fn, in_axes=(None, 0))(policy_params, flat_obs)
+            return mean.reshape(traj.x.shape[:3] + (self.task.dU,))
+        feats = self._condition_features(policy_params, traj)  # [M, F]
+        head = lambda f, s: self.head_fn(policy_params, f, s)
+        return jax.vmap(lambda f, st: jax.vmap(jax.vmap(lambda s: head(f, s)))(st))(feats, traj.obs["state"])
 
     def _rows_obs(self, traj: Trajectories):
         """Observations with axes [M, N, T, ...] (vision images repeated along T)."""
@@ -315,15 +344,27 @@ class MDGPS:
         return {"state": traj.obs["state"], "image": img}
 
     def s_step(self, policy, opt_state, traj_lg: LinearGaussianPolicy, traj: Trajectories, key):
-        """Distill per-condition LG controllers into the network on the samples' observations."""
+        """Distill per-condition LG controllers into the network on the samples' observations.
+
+        Vision: the M N T rows share the M conditions' t = 0 images, so each Adam step runs
+        the conv trunk on those M images only (``distill.distill_shared_images``; with
+        ``freeze_conv``, once before the steps) and the head on the minibatch's rows.
+        """
         c = self.config
         mean, prec = jax.vmap(distill_lib.lg_targets)(traj_lg, traj.x)  # [M, N, T, dU], [..., dU, dU]
         rows = lambda a: a.reshape((-1,) + a.shape[3:])
-        obs = jax.tree.map(rows, self._rows_obs(traj))
         trainable = networks.trainable_mask(policy, frozen=("trunk",) if c.freeze_conv else ())
-        policy, opt_state, m = distill_lib.distill(
-            policy, opt_state, self.optimizer, self.apply_fn, obs, rows(mean), rows(prec), key,
-            c.policy_iterations, c.policy_batch_size, c.policy_weight_decay, trainable)
+        if self.task.image_shape is None:
+            policy, opt_state, m = distill_lib.distill(
+                policy, opt_state, self.optimizer, self.apply_fn, rows(traj.obs), rows(mean), rows(prec), key,
+                c.policy_iterations, c.policy_batch_size, c.policy_weight_decay, trainable)
+        else:
+            M, N, T = traj.x.shape[:3]
+            image_index = jnp.repeat(jnp.arange(M, dtype=jnp.int32), N * T)  # rows are condition-major
+            policy, opt_state, m = distill_lib.distill_shared_images(
+                policy, opt_state, self.optimizer, self.features_fn, self.head_fn, self._condition_obs(traj),
+                image_index, rows(traj.obs["state"]), rows(mean), rows(prec), key, c.policy_iterations,
+                c.policy_batch_size, c.policy_weight_decay, trainable, freeze_features=c.freeze_conv)
         var = distill_lib.policy_variance(rows(prec))
         return policy, opt_state, var, m["data_loss"][-1] if c.policy_iterations > 0 else jnp.zeros(())
 

@@ -18,12 +18,15 @@ policy outputs nearly zero actions.
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import Any, Callable, NamedTuple, Sequence
 
 import chex
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+from jax import lax
+from jax.custom_derivatives import SymbolicZero
 
 Array = jax.Array
 PyTree = Any
@@ -94,12 +97,89 @@ def as_float_image(image: Array) -> Array:
     return image.astype(jnp.float32)
 
 
+def _same_padding(size: int, k: int, stride: int) -> tuple[int, int]:
+    """lax's "SAME" padding of one spatial axis: output ceil(size / stride)."""
+    out = -(-size // stride)
+    total = max((out - 1) * stride + k - size, 0)
+    return total // 2, total - total // 2
+
+
+def _patches(x: Array, kh: int, kw: int, stride: int) -> Array:
+    """im2col of a "SAME" conv: x [B, H, W, C] -> [B, Ho, Wo, kh * kw * C], entries ordered
+    (i, j, c) to match a kernel [kh, kw, C, O] reshaped to [kh * kw * C, O]. Only pads,
+    strided slices and a concatenation (cheap to differentiate anywhere)."""
+    _, H, W, _ = x.shape
+    (t, b), (l, r) = _same_padding(H, kh, stride), _same_padding(W, kw, stride)
+    Ho, Wo = -(-H // stride), -(-W // stride)
+    xp = jnp.pad(x, ((0, 0), (t, b), (l, r), (0, 0)))
+    cols = [xp[:, i:i + (Ho - 1) * stride + 1:stride, j:j + (Wo - 1) * stride + 1:stride, :]
+            for i in range(kh) for j in range(kw)]
+    return jnp.concatenate(cols, axis=-1)
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(2,))
+def conv2d_same(x: Array, kernel: Array, stride: int) -> Array:
+    """2-D "SAME" convolution, x [B, H, W, C] (NHWC), kernel [kh, kw, C, O] (HWIO).
+
+    The value is ``lax.conv_general_dilated`` exactly as ``flax.linen.Conv`` calls it. The
+    derivative is the same linear map written as im2col patches times the kernel matrix, so
+    that reverse mode transposes it into matrix products and pads instead of XLA's
+    transposed convolutions: on CPU those are emitted as slow generic loops inside a
+    ``lax.scan`` (the S-step's Adam steps), about 9x slower than the same gradient outside
+    a loop; the patch form is fast in both places.
+    """
+    dn = lax.conv_dimension_numbers(x.shape, kernel.shape, ("NHWC", "HWIO", "NHWC"))
+    return lax.conv_general_dilated(x, kernel, (stride, stride), "SAME", lhs_dilation=(1, 1),
+                                    rhs_dilation=(1, 1), dimension_numbers=dn, feature_group_count=1)
+
+
+def _conv2d_same_jvp(stride, primals, tangents):
+    x, kernel = primals
+    dx, dk = tangents
+    y = conv2d_same(x, kernel, stride)
+    kh, kw, _, O = kernel.shape
+    mat = lambda k: jnp.reshape(k, (-1, O))
+    dy = jnp.zeros_like(y)
+    if not isinstance(dx, SymbolicZero):
+        dy = dy + _patches(dx, kh, kw, stride) @ mat(kernel)
+    if not isinstance(dk, SymbolicZero):
+        dy = dy + _patches(x, kh, kw, stride) @ mat(dk)
+    return y, dy
+
+
+conv2d_same.defjvp(_conv2d_same_jvp, symbolic_zeros=True)
+
+
+class Conv2D(nn.Module):
+    """``flax.linen.Conv(features, (k, k), strides=(s, s), padding="SAME")`` with the same
+    parameters ("kernel" [k, k, C, features], "bias" [features]), the same initialisation
+    and the same values, computed by :func:`conv2d_same` (its gradient is fast inside loops).
+    Input [H, W, C] or [B, H, W, C]."""
+
+    features: int
+    kernel_size: int = 5
+    stride: int = 1
+    init_std: float = 0.01
+
+    @nn.compact
+    def __call__(self, x: Array) -> Array:
+        k = self.kernel_size
+        kernel = self.param("kernel", _normal(self.init_std), (k, k, x.shape[-1], self.features), jnp.float32)
+        bias = self.param("bias", nn.initializers.zeros, (self.features,), jnp.float32)
+        unbatched = x.ndim == 3
+        h = x[None] if unbatched else x
+        y = conv2d_same(h, kernel, self.stride)
+        y = y + jnp.reshape(bias, (1, 1, 1, self.features))
+        return y[0] if unbatched else y
+
+
 class ConvTrunk(nn.Module):
     """Conv feature-point encoder: image [H, W, 3] -> [2 * num_filters[-1]] feature points.
 
     conv1 5x5 stride 2 SAME ReLU (64x80 -> 32x40), conv2 and conv3 5x5 stride 1 SAME
     ReLU, then :func:`spatial_softmax`. 15 filters each gives 30 feature points.
-    Weights N(0, init_std^2), biases 0 (original).
+    Weights N(0, init_std^2), biases 0 (original). The layers are :class:`Conv2D`
+    (``flax.linen.Conv``'s parameters and values, a gradient that is fast inside loops).
     """
 
     num_filters: Sequence[int] = (15, 15, 15)
@@ -110,10 +190,8 @@ class ConvTrunk(nn.Module):
     def __call__(self, image: Array) -> Array:
         h = as_float_image(image)
         for i, f in enumerate(self.num_filters):
-            h = nn.Conv(f, (self.kernel_size, self.kernel_size),
-                        strides=(2, 2) if i == 0 else (1, 1), padding="SAME",
-                        kernel_init=_normal(self.init_std),
-                        bias_init=nn.initializers.zeros, name=f"conv{i + 1}")(h)
+            h = Conv2D(f, self.kernel_size, stride=2 if i == 0 else 1, init_std=self.init_std,
+                       name=f"conv{i + 1}")(h)
             h = nn.relu(h)
         return spatial_softmax(h)
 
@@ -129,6 +207,9 @@ class ConvPolicy(nn.Module):
     ``features(image) -> [30]`` exposes the trunk (call it with
     ``module.apply(variables, image, method=ConvPolicy.features)`` or via
     :func:`make_features_fn`), so the reward net and S3G can reuse the conv features.
+    ``head_from_features(state, features) -> mean`` is the rest of the network
+    (:func:`make_head_fn`); ``__call__`` is exactly their composition, so callers whose
+    rows share a few images can run the trunk once per image and only the head per row.
     The trunk's parameters live under ``params["trunk"]``.
     """
 
@@ -144,10 +225,12 @@ class ConvPolicy(nn.Module):
     def features(self, image: Array) -> Array:
         return self.trunk(image)
 
-    def __call__(self, obs: dict) -> Array:
-        feats = self.trunk(obs["image"])
-        state = jnp.asarray(obs["state"], jnp.float32)
+    def head_from_features(self, state: Array, feats: Array) -> Array:
+        state = jnp.asarray(state, jnp.float32)
         return self.head(jnp.concatenate([state, feats], axis=-1))
+
+    def __call__(self, obs: dict) -> Array:
+        return self.head_from_features(obs["state"], self.trunk(obs["image"]))
 
 
 # ----------------------------------------------------------------------------------------
@@ -246,6 +329,25 @@ class FeaturesApply:
 def make_features_fn(module: ConvPolicy) -> Callable[[PyTree, Array], Array]:
     """``features(params, image) -> [30]``; params: PolicyParams or raw flax variables."""
     return FeaturesApply(module)
+
+
+@dataclasses.dataclass(frozen=True)
+class HeadApply:
+    """head(params: PolicyParams, features [2 * filters], state [dO]) -> mean [dU] of a
+    :class:`ConvPolicy`, for ONE row; the state is normalised first, as in
+    :class:`PolicyApply`, so ``head(p, features(p, image), state)`` equals
+    ``PolicyApply(module)(p, {"image": image, "state": state})``."""
+
+    module: nn.Module
+
+    def __call__(self, params: PolicyParams, feats: Array, state: Array) -> Array:
+        state = normalize_obs(params.obs_norm, state)
+        return self.module.apply(params.net, state, feats, method=type(self.module).head_from_features)
+
+
+def make_head_fn(module: ConvPolicy) -> Callable[[PolicyParams, Array, Array], Array]:
+    """``head(params, features, state) -> mean``: the image policy after its conv trunk."""
+    return HeadApply(module)
 
 
 def trainable_mask(params: PyTree, frozen: Sequence[str] = ()) -> PyTree:
