@@ -79,6 +79,21 @@ def _masked_proposals(proposals: LinearGaussianPolicy, proposal_counts: Array):
     return Ks, ks, covs, log_c
 
 
+def _check_mixture_args(x: Array, u: Array, proposals: LinearGaussianPolicy, proposal_counts: Array) -> int:
+    """Shape checks shared by the mixture densities; returns the number of trajectories N."""
+    chex.assert_rank([x, u, proposals.K, proposals.k, proposals.cov, proposal_counts],
+                     [3, 3, 4, 3, 4, 1])
+    N, T, dX = x.shape
+    dU = u.shape[-1]
+    P = proposals.K.shape[0]
+    chex.assert_shape(u, (N, T, dU))
+    chex.assert_shape(proposals.K, (P, T, dU, dX))
+    chex.assert_shape(proposals.k, (P, T, dU))
+    chex.assert_shape(proposals.cov, (P, T, dU, dU))
+    chex.assert_shape(proposal_counts, (P,))
+    return N
+
+
 def trajectory_log_density(x: Array, u: Array, proposals: LinearGaussianPolicy,
                            proposal_counts: Array) -> Array:
     """log q(tau) of each trajectory under the count-weighted mixture of LG controllers.
@@ -98,26 +113,11 @@ def trajectory_log_density(x: Array, u: Array, proposals: LinearGaussianPolicy,
     Returns:
       [N] log densities.
     """
-    chex.assert_rank([x, u, proposals.K, proposals.k, proposals.cov, proposal_counts],
-                     [3, 3, 4, 3, 4, 1])
-    N, T, dX = x.shape
-    dU = u.shape[-1]
-    P = proposals.K.shape[0]
-    chex.assert_shape(u, (N, T, dU))
-    chex.assert_shape(proposals.K, (P, T, dU, dX))
-    chex.assert_shape(proposals.k, (P, T, dU))
-    chex.assert_shape(proposals.cov, (P, T, dU, dU))
-    chex.assert_shape(proposal_counts, (P,))
+    N = _check_mixture_args(x, u, proposals, proposal_counts)
 
-    counts = jnp.asarray(proposal_counts, jnp.float32)
-    used = counts > 0
     # Padding entries are replaced by a harmless controller so nothing NaN is computed.
-    Ks = jnp.where(used[:, None, None, None], proposals.K, 0.0)
-    ks = jnp.where(used[:, None, None], proposals.k, 0.0)
-    eye = jnp.eye(dU, dtype=jnp.float32)
-    covs = jnp.where(used[:, None, None, None], proposals.cov, eye)
-    log_w = jnp.where(used, jnp.log(jnp.where(used, counts, 1.0)) - jnp.log(jnp.sum(counts)),
-                      -jnp.inf)
+    Ks, ks, covs, log_c = _masked_proposals(proposals, proposal_counts)
+    log_w = log_c - jnp.log(jnp.sum(jnp.asarray(proposal_counts, jnp.float32)))
 
     per_prop = jax.vmap(  # over proposals
         jax.vmap(_gaussian_action_loglik, in_axes=(0, 0, None, None, None)),  # over samples
@@ -150,16 +150,7 @@ def mixture_log_sum(x: Array, u: Array, proposals: LinearGaussianPolicy, proposa
     Returns:
       [N].
     """
-    chex.assert_rank([x, u, proposals.K, proposals.k, proposals.cov, proposal_counts],
-                     [3, 3, 4, 3, 4, 1])
-    N, T, dX = x.shape
-    dU = u.shape[-1]
-    P = proposals.K.shape[0]
-    chex.assert_shape(u, (N, T, dU))
-    chex.assert_shape(proposals.K, (P, T, dU, dX))
-    chex.assert_shape(proposals.k, (P, T, dU))
-    chex.assert_shape(proposals.cov, (P, T, dU, dU))
-    chex.assert_shape(proposal_counts, (P,))
+    N = _check_mixture_args(x, u, proposals, proposal_counts)
     if N == 0:
         return jnp.zeros((0,), jnp.float32)
     Ks, ks, covs, log_c = _masked_proposals(proposals, proposal_counts)
@@ -173,6 +164,7 @@ def mixture_log_sum(x: Array, u: Array, proposals: LinearGaussianPolicy, proposa
         return jax.nn.logsumexp(log_c + ll)
 
     if block_size is None:
+        P, T, dU = proposals.k.shape
         block_size = LOG_Q_BLOCK_ELEMENTS // max(1, P * T * dU)
     block_size = max(1, int(block_size))
     if block_size >= N:
