@@ -355,6 +355,7 @@ def main(argv=None):
         "task": TASK,
         "machine": common.finish_info(info),
         "settings": {k_: v for k_, v in vars(args).items() if k_ not in ("out", "no_readme")},
+        "matmul_precision": os.environ.get("S3G_JAX_MATMUL_PRECISION", "highest"),
         "sizes": {"M": M, "N": conf.s3g.num_samples, "T": task.T, "seeds": S, "baseline_seeds": B,
                   "capacity_iterations": its, "sample_capacity": algo.sample_capacity,
                   "proposal_capacity": algo.proposal_capacity, "ioc_iterations": conf.ioc.iterations,

@@ -14,10 +14,39 @@ factor and NaN where the matrix is not positive definite.
 
 from __future__ import annotations
 
+import functools
+import os
+
 import jax
 import jax.numpy as jnp
 
 Array = jax.Array
+
+
+def full_precision(fn):
+    """``fn`` traced with float32 matrix products at full precision.
+
+    On recent NVIDIA GPUs XLA's default for float32 ``dot``/``conv`` is TensorFloat-32
+    (10-bit mantissa, relative error ~1e-3). The Riccati recursion, the dynamics
+    regression and the KL dual search are ill-conditioned enough that such errors
+    change the result at O(1) (measured on an H100: a vmapped and an unvmapped run of
+    the same S3G iteration disagreed). Every numerical entry point of the library is
+    wrapped with this, so it holds when the functions are embedded in other code too;
+    it costs nothing on CPU, where float32 products are exact float32 already.
+
+    The environment variable ``S3G_JAX_MATMUL_PRECISION`` (read when a function is
+    traced) names another precision for experiments (``default``: XLA's own choice).
+    """
+
+    @functools.wraps(fn)
+    def wrapped(*args, **kwargs):
+        precision = os.environ.get("S3G_JAX_MATMUL_PRECISION", "highest")
+        if precision == "default":
+            return fn(*args, **kwargs)
+        with jax.default_matmul_precision(precision):
+            return fn(*args, **kwargs)
+
+    return wrapped
 
 
 def cholesky(a: Array) -> Array:

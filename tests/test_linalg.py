@@ -45,3 +45,39 @@ def test_vector_rhs_vmap_and_grad():
     g = np.asarray(jax.grad(f)(a[0]))
     y = np.linalg.solve(np.asarray(a[0]), np.asarray(b[0]))
     np.testing.assert_allclose(0.5 * (g + g.T), -np.outer(y, y), rtol=1e-3, atol=1e-4)
+
+
+def _dot_precisions(lowered_text):
+    """The precision attribute of every dot_general in a lowered program."""
+    import re
+
+    dots = [line for line in lowered_text.splitlines() if "dot_general" in line]
+    return dots, [re.search(r"precision = \[(\w+), (\w+)\]", line) for line in dots]
+
+
+def test_numerical_entry_points_trace_full_precision_products():
+    """Accelerators default float32 products to TF32; the library's numerics must not
+    (ill-conditioned Riccati / regression solves). Every dot of the lowered programs is
+    HIGHEST, also when the caller's own code runs under a low-precision default."""
+    from s3g_jax.control import dynamics, lqg
+    from s3g_jax.reward import ioc
+    from s3g_jax.types import LinearGaussianPolicy
+
+    k = jax.random.split(jax.random.PRNGKey(3), 4)
+    N, T, dX, dU = 4, 3, 3, 2
+    x = jax.random.normal(k[0], (N, T, dX))
+    u = jax.random.normal(k[1], (N, T, dU))
+    props = LinearGaussianPolicy(K=jnp.zeros((2, T, dU, dX)), k=jnp.zeros((2, T, dU)),
+                                 cov=jnp.broadcast_to(jnp.eye(dU), (2, T, dU, dU)))
+    dyn = dynamics.fit(x, u)
+    programs = {
+        "dynamics.fit": jax.jit(dynamics.fit).lower(x, u),
+        "lqg.forward": jax.jit(lqg.forward).lower(dyn, jax.tree.map(lambda a: a[0], props)),
+        "ioc.trajectory_log_density": jax.jit(ioc.trajectory_log_density).lower(x, u, props, jnp.array([1.0, 3.0])),
+    }
+    with jax.default_matmul_precision("bfloat16"):
+        programs["dynamics.fit under a bfloat16 default"] = jax.jit(dynamics.fit).lower(x + 1.0, u)
+    for name, lowered in programs.items():
+        dots, prec = _dot_precisions(lowered.as_text())
+        assert dots, name
+        assert all(m is not None and m.groups() == ("HIGHEST", "HIGHEST") for m in prec), (name, dots[:2])

@@ -38,6 +38,7 @@ import numpy as np
 import optax
 
 from s3g_jax import rollout
+from s3g_jax.linalg import full_precision
 from s3g_jax.control import dynamics as dyn_lib
 from s3g_jax.control import lqg, quadratize, step_size
 from s3g_jax.envs.base import Task
@@ -462,6 +463,7 @@ class MDGPS:
             metrics["true_cost"] = jnp.mean(jnp.sum(traj.cost, axis=-1))
         return new_state, metrics
 
+    @full_precision
     def _iteration(self, state: MDGPSState, cost_params=None) -> Tuple[MDGPSState, dict]:
         state, traj = self.sample(state)
         return self.update(state, traj, cost_params)

@@ -31,6 +31,7 @@ import jax.numpy as jnp
 import optax
 
 from s3g_jax import rollout
+from s3g_jax.linalg import full_precision
 from s3g_jax.algo import mdgps
 from s3g_jax.envs.base import Task
 from s3g_jax.reward import cost_net, ioc
@@ -251,6 +252,7 @@ class S3G:
         metrics = {k: v[-1] for k, v in m.items()}
         return state._replace(cost_params=params, cost_opt_state=opt_state, samples=samples, demos=demos), metrics
 
+    @full_precision
     def _iteration(self, state: S3GState) -> Tuple[S3GState, dict]:
         algo = self.algo
         # 5. run the policy in the unlabeled MDPs (no reward)

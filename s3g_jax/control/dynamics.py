@@ -31,6 +31,7 @@ import chex
 import jax
 import jax.numpy as jnp
 
+from s3g_jax.linalg import full_precision
 from s3g_jax import linalg
 from s3g_jax.control import gmm as gmm_lib
 from s3g_jax.types import LinearDynamics
@@ -72,6 +73,7 @@ def transition_points(x: Array, u: Array) -> Array:
     return jnp.concatenate([x[:, :-1], u[:, :-1], x[:, 1:]], axis=-1)
 
 
+@full_precision
 def update_prior(prior: Optional[DynamicsPrior], key: Array, x: Array, u: Array, num_clusters: int,
                  num_iters: int, capacity: int = DEFAULT_CAPACITY) -> DynamicsPrior:
     """Add this iteration's trajectories to the prior and refit its mixture by EM.
@@ -204,6 +206,7 @@ def posterior(points: Array, mu0: Optional[Array] = None, phi: Optional[Array] =
     return mu, _sym(sigma)
 
 
+@full_precision
 def fit(x: Array, u: Array, prior: Optional[DynamicsPrior] = None, regularization: float = 1e-6,
         strength: float = 1.0, initial_state_var: float = 1e-6) -> LinearDynamics:
     """Fit time-varying linear-Gaussian dynamics to N trajectories of one condition.

@@ -18,6 +18,7 @@ import chex
 import jax
 import jax.numpy as jnp
 
+from s3g_jax.linalg import full_precision
 from s3g_jax.types import QuadraticCost, symmetrize
 
 Array = jax.Array
@@ -35,6 +36,7 @@ def _local(cost_fn: Callable, dx: int, x: Array, u: Array, t: Array, args: tuple
     return value, grad, hess, y
 
 
+@full_precision
 def expand_with_values(cost_fn: Callable, x: Array, u: Array, *args) -> tuple[QuadraticCost, Array]:
     """Sample-averaged global quadratic model of ``cost_fn`` and the per-sample costs.
 
@@ -64,6 +66,7 @@ def expand_with_values(cost_fn: Callable, x: Array, u: Array, *args) -> tuple[Qu
     return cost, value
 
 
+@full_precision
 def expand(cost_fn: Callable, x: Array, u: Array, *args) -> QuadraticCost:
     """Sample-averaged global quadratic model of ``cost_fn`` (see ``expand_with_values``)."""
     return expand_with_values(cost_fn, x, u, *args)[0]
