@@ -256,6 +256,24 @@ def write_json(path: str, doc: Dict[str, Any]) -> str:
     return path
 
 
+def finish(name: str, args, info: Dict[str, Any], t0: float, markdown: Callable[[Dict[str, Any]], str],
+           section: Optional[str] = None, title: Optional[str] = None, log: Callable[[str], None] = print,
+           **fields) -> Dict[str, Any]:
+    """The closing block of every benchmark: the JSON document (name, machine, settings, ``fields``,
+    total time), its markdown table printed, written to ``args.out`` and, unless
+    ``args.no_readme``, into the README section ``section`` (default ``name``)."""
+    doc = {"benchmark": name, "machine": finish_info(info),
+           "settings": {k: v for k, v in vars(args).items() if k not in ("out", "no_readme")},
+           **fields, "total_s": time.perf_counter() - t0}
+    doc["markdown"] = markdown(doc)
+    log("\n" + doc["markdown"])
+    write_json(args.out, doc)
+    if not args.no_readme:
+        update_readme(section or name, doc["markdown"], title=title)
+    log(f"\nwrote {args.out} ({doc['total_s']:.0f} s)")
+    return doc
+
+
 def update_readme(section: str, text: str, path: str = README, title: Optional[str] = None) -> bool:
     """Replace the text between ``<!-- section:start -->`` and ``<!-- section:end -->``.
 

@@ -462,24 +462,12 @@ def main(argv=None):
             r = run_case(case, args, lambda s: print(s, flush=True))
             results += r["rows"]
             parts.append(r["parts"])
-    doc = {
-        "benchmark": "functions",
-        "machine": common.finish_info(info),
-        "settings": {k: v for k, v in vars(args).items() if k not in ("out", "no_readme")},
-        "numpy_blas_threads": os.environ.get("OPENBLAS_NUM_THREADS"),
-        "units": {"compile_s": "ahead-of-time lower + compile of the jitted function",
-                  "run_s": "median of the timed calls of the compiled executable (NumPy: of the calls after the first)",
-                  "numpy_over_jax": "NumPy run_s / JAX run_s"},
-        "results": results,
-        "parts": parts,
-        "total_s": time.perf_counter() - t0,
-    }
-    doc["markdown"] = markdown(doc)
-    print("\n" + doc["markdown"])
-    common.write_json(args.out, doc)
-    if not args.no_readme:
-        common.update_readme("functions", doc["markdown"], title="Functions")
-    print(f"\nwrote {args.out} ({doc['total_s']:.0f} s)")
+    common.finish("functions", args, info, t0, markdown, title="Functions",
+                  numpy_blas_threads=os.environ.get("OPENBLAS_NUM_THREADS"),
+                  units={"compile_s": "ahead-of-time lower + compile of the jitted function",
+                         "run_s": "median of the timed calls of the compiled executable (NumPy: of the calls after the first)",
+                         "numpy_over_jax": "NumPy run_s / JAX run_s"},
+                  results=results, parts=parts)
 
 
 if __name__ == "__main__":

@@ -304,23 +304,13 @@ def main(argv=None):
     results = []
     for name in common.resolve_tasks(args.tasks):
         results += run_task(name, args, lambda s: print(s, flush=True))
-    doc = {
-        "benchmark": "iteration",
-        "machine": common.finish_info(info),
-        "settings": {k: v for k, v in vars(args).items() if k not in ("out", "no_readme")},
-        "units": {"compile_s": "ahead-of-time lower + compile of the jitted iteration",
-                  "run_s": "median wall time of one iteration at the steady state",
-                  "share": "stage run_s / iteration run_s"},
-        "results": results,
-        "total_s": time.perf_counter() - t0,
-    }
-    doc["markdown"] = markdown(doc)
-    print("\n" + doc["markdown"])
-    common.write_json(args.out, doc)
-    if not args.no_readme:
-        section = "iteration" if args.backend == "mjx" else f"iteration-{args.backend}"
-        common.update_readme(section, doc["markdown"], title=f"Iteration ({args.backend})")
-    print(f"\nwrote {args.out} ({doc['total_s']:.0f} s)")
+    common.finish("iteration", args, info, t0, markdown,
+                  section="iteration" if args.backend == "mjx" else f"iteration-{args.backend}",
+                  title=f"Iteration ({args.backend})",
+                  units={"compile_s": "ahead-of-time lower + compile of the jitted iteration",
+                         "run_s": "median wall time of one iteration at the steady state",
+                         "share": "stage run_s / iteration run_s"},
+                  results=results)
 
 
 if __name__ == "__main__":

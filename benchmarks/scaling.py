@@ -119,23 +119,10 @@ def main(argv=None):
                         "per_mdp_s": t["run_s"] / M})
         print(f"  mdps  M={M:<5} N={N}  compile {t['compile_s']:6.1f} s  iteration {common.fmt_s(t['run_s']):>9}"
               f"  per MDP {common.fmt_s(t['run_s'] / M)}", flush=True)
-    doc = {
-        "benchmark": "scaling",
-        "task": TASK,
-        "machine": common.finish_info(info),
-        "settings": {k: v for k, v in vars(args).items() if k not in ("out", "no_readme")},
-        "units": {"run_s": "median wall time of one (batched) iteration at the steady state",
-                  "compile_s": "ahead-of-time lower + compile"},
-        "results": results,
-        "skipped": skipped,
-        "total_s": time.perf_counter() - t0,
-    }
-    doc["markdown"] = markdown(doc)
-    print("\n" + doc["markdown"])
-    common.write_json(args.out, doc)
-    if not args.no_readme:
-        common.update_readme("scaling", doc["markdown"], title="Scaling")
-    print(f"\nwrote {args.out} ({doc['total_s']:.0f} s)")
+    common.finish("scaling", args, info, t0, markdown, title="Scaling", task=TASK,
+                  units={"run_s": "median wall time of one (batched) iteration at the steady state",
+                         "compile_s": "ahead-of-time lower + compile"},
+                  results=results, skipped=skipped)
 
 
 def markdown(doc: Dict[str, Any]) -> str:

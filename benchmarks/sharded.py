@@ -350,33 +350,21 @@ def main(argv=None):
     if "sharded" in results and "one_device" in results:
         a, b = results["sharded"], results["one_device"]
         results["speedup_per_seed"] = b["per_seed_s"] / a["per_seed_s"]
-    doc = {
-        "benchmark": "sharded",
-        "task": TASK,
-        "machine": common.finish_info(info),
-        "settings": {k_: v for k_, v in vars(args).items() if k_ not in ("out", "no_readme")},
-        "matmul_precision": os.environ.get("S3G_JAX_MATMUL_PRECISION", "highest"),
-        "sizes": {"M": M, "N": conf.s3g.num_samples, "T": task.T, "seeds": S, "baseline_seeds": B,
-                  "capacity_iterations": its, "sample_capacity": algo.sample_capacity,
-                  "proposal_capacity": algo.proposal_capacity, "ioc_iterations": conf.ioc.iterations,
-                  "policy_iterations": conf.s3g.policy_iterations, "em_iters": conf.s3g.dyn_em_iters,
-                  "refresh_bytes_estimate_per_seed": est(its), "device_bytes_limit": mem},
-        "units": {"compile_s": "ahead-of-time lower + compile of the (sharded) vmapped iteration",
-                  "run_s": "median wall time of one iteration of all the run's seeds",
-                  "per_seed_s": "run_s / seeds", "speedup_per_seed": "one-device per_seed_s / sharded per_seed_s"},
-        "init_s": init_s,
-        "results": results,
-        "agreement": agreement,
-        "errors": errors,
-        "notes": notes,
-        "total_s": time.perf_counter() - t_start,
-    }
-    doc["markdown"] = markdown(doc)
-    log("\n" + doc["markdown"])
-    common.write_json(args.out, doc)
-    if not args.no_readme:
-        common.update_readme("sharded", doc["markdown"], title="Sharded seeds")
-    log(f"\nwrote {args.out} ({doc['total_s']:.0f} s)")
+    common.finish("sharded", args, info, t_start, markdown, title="Sharded seeds", log=log, task=TASK,
+                  matmul_precision=os.environ.get("S3G_JAX_MATMUL_PRECISION", "highest"),
+                  sizes={"M": M, "N": conf.s3g.num_samples, "T": task.T, "seeds": S, "baseline_seeds": B,
+                         "capacity_iterations": its, "sample_capacity": algo.sample_capacity,
+                         "proposal_capacity": algo.proposal_capacity, "ioc_iterations": conf.ioc.iterations,
+                         "policy_iterations": conf.s3g.policy_iterations, "em_iters": conf.s3g.dyn_em_iters,
+                         "refresh_bytes_estimate_per_seed": est(its), "device_bytes_limit": mem},
+                  units={"compile_s": "ahead-of-time lower + compile of the (sharded) vmapped iteration",
+                         "run_s": "median wall time of one iteration of all the run's seeds",
+                         "per_seed_s": "run_s / seeds", "speedup_per_seed": "one-device per_seed_s / sharded per_seed_s"},
+                  init_s=init_s,
+                  results=results,
+                  agreement=agreement,
+                  errors=errors,
+                  notes=notes)
     return 0 if not errors else 1
 
 

@@ -159,8 +159,8 @@ def seeds_iteration(algo) -> Callable:
     """``jax.jit(jax.vmap(algo._iteration))``: one iteration of every seed.
 
     ``state`` [S, ...] -> (state [S, ...], metrics, every leaf [S, ...]). The program runs where
-    its input lies (one device); any backend. Note that under vmap the iteration counter is
-    batched, so ``lax.cond`` on it (the first-iteration branches) runs both branches.
+    its input lies (one device); any backend. Under vmap the iteration counter is batched; the
+    iteration's first-iteration choices are ``where`` selects, not ``lax.cond``, so no branch runs twice.
     """
     return jax.jit(jax.vmap(algo._iteration))
 

@@ -178,6 +178,21 @@ def test_update_prior_buffer_and_warm_start():
     assert p4.gmm.mu.shape[0] == K + 1 and float(p4.n_init) == 8 * (T - 1)
 
 
+def test_update_prior_fresh_flag_equals_both_calls_under_vmap():
+    """fresh=True on an existing prior is the prior=None call, fresh=False the warm call, also
+    with the flag batched under vmap (the seeds of one program at different iterations)."""
+    rng = np.random.default_rng(6)
+    F, f = random_system(rng)
+    (x1, u1), (x2, u2) = [simulate(rng, F, f, 5) for _ in range(2)]
+    key = jax.random.PRNGKey(7)
+    p1 = _update(None, key, j(x1), j(u1), K, ITERS, 8)
+    want = {True: _update(None, key, j(x2), j(u2), K, ITERS, 8), False: _update(p1, key, j(x2), j(u2), K, ITERS, 8)}
+    flagged = jax.jit(jax.vmap(lambda fl: dynamics.update_prior(p1, key, j(x2), j(u2), K, ITERS, fresh=fl)))(
+        jnp.array([True, False]))
+    for i, fl in enumerate((True, False)):
+        for a, b in zip(jax.tree.leaves(want[fl]), jax.tree.leaves(flagged)):
+            np.testing.assert_allclose(b[i], a, rtol=1e-5, atol=1e-6)
+
 def test_jit_and_vmap_equal_unbatched_and_no_nan_over_seeds():
     rng = np.random.default_rng(5)
     data = []

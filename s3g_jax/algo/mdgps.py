@@ -398,12 +398,11 @@ class MDGPS:
         # 3. dynamics per condition, with the GMM prior
         prior_keys = jax.random.split(k_prior, M)
 
-        def prior_update(prior, k, x, u):
-            fresh = lambda: dyn_lib.update_prior(None, k, x, u, self.num_clusters, c.dyn_em_iters, c.dyn_max_samples)
-            warm = lambda: dyn_lib.update_prior(prior, k, x, u, self.num_clusters, c.dyn_em_iters)
-            return jax.lax.cond(first, fresh, warm)
-
-        dyn_prior = jax.vmap(prior_update)(state.dyn_prior, prior_keys, traj.x, traj.u)
+        # (one code path with a traced "fresh" flag, not lax.cond: under vmap over seeds the flag is
+        # batched and a cond would run both EM fits)
+        dyn_prior = jax.vmap(lambda p, k, x, u: dyn_lib.update_prior(p, k, x, u, self.num_clusters, c.dyn_em_iters,
+                                                                     fresh=first))(
+            state.dyn_prior, prior_keys, traj.x, traj.u)
         dynamics = jax.vmap(lambda x, u, p: dyn_lib.fit(x, u, p, c.dyn_regularization))(traj.x, traj.u, dyn_prior)
 
         # 4. cost model; the previous cost on the current samples for the step-size rule

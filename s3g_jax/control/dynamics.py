@@ -75,7 +75,7 @@ def transition_points(x: Array, u: Array) -> Array:
 
 @full_precision
 def update_prior(prior: Optional[DynamicsPrior], key: Array, x: Array, u: Array, num_clusters: int,
-                 num_iters: int, capacity: int = DEFAULT_CAPACITY) -> DynamicsPrior:
+                 num_iters: int, capacity: int = DEFAULT_CAPACITY, fresh: Optional[Array] = None) -> DynamicsPrior:
     """Add this iteration's trajectories to the prior and refit its mixture by EM.
 
     prior: the previous ``DynamicsPrior`` or None (first iteration); key: PRNG key (used only for a fresh
@@ -84,6 +84,10 @@ def update_prior(prior: Optional[DynamicsPrior], key: Array, x: Array, u: Array,
     The mixture is warm-started from ``prior.gmm`` when it has K clusters (N_init is then kept), else
     freshly initialised on the stored points (N_init = their number). x0_mean / x0_var are taken over the
     stored trajectories (the current ones included), the initial-state prior of ``fit``.
+    fresh: optional traced bool scalar; where true, ``prior`` only fixes the shapes: its buffer is
+    emptied and the mixture initialised afresh, exactly as ``prior=None`` would. One code path for
+    both cases, so under ``vmap`` over a batched flag (seeds at their own iteration) only one EM
+    runs, where ``lax.cond`` between the two calls would run both.
     """
     chex.assert_rank([x, u], 3)
     chex.assert_equal_shape_prefix([x, u], 2)
@@ -100,6 +104,8 @@ def update_prior(prior: Optional[DynamicsPrior], key: Array, x: Array, u: Array,
         b = buf_x.shape[0]
         chex.assert_shape(buf_x, (b,) + x.shape[1:])
         chex.assert_shape(buf_u, (b,) + u.shape[1:])
+        if fresh is not None:
+            buf_x, buf_u, buf_w = (jnp.where(fresh, jnp.zeros_like(a), a) for a in (buf_x, buf_u, buf_w))
     buf_x = jnp.concatenate([buf_x, x], axis=0)[-b:]
     buf_u = jnp.concatenate([buf_u, u], axis=0)[-b:]
     buf_w = jnp.concatenate([buf_w, jnp.ones((n,), dtype)], axis=0)[-b:]
@@ -112,6 +118,9 @@ def update_prior(prior: Optional[DynamicsPrior], key: Array, x: Array, u: Array,
     else:
         gmm0 = prior.gmm
         n_init = jnp.asarray(prior.n_init, dtype)
+        if fresh is not None:
+            gmm0 = jax.tree.map(lambda a, b_: jnp.where(fresh, a, b_), gmm_lib.init(key, points, k, point_w), gmm0)
+            n_init = jnp.where(fresh, jnp.sum(point_w), n_init)
     mixture, _ = gmm_lib.fit(points, gmm0, num_iters, point_w)
 
     total = jnp.maximum(jnp.sum(buf_w), 1.0)
