@@ -103,7 +103,7 @@ def test_true_cost_twice_differentiable_and_success():
 
 def test_bad_inputs_raise():
     task = envs.make("reacher_mass")
-    state = task.reset({"density": jnp.array(1.0)}, jax.random.PRNGKey(0))
+    state = jax.jit(task.reset)({"density": jnp.array(1.0)}, jax.random.PRNGKey(0))
     with pytest.raises(AssertionError):
         task.step({"density": jnp.array(1.0)}, state, jnp.zeros(3))  # wrong action shape
     with pytest.raises(ValueError, match="outside the family"):
@@ -117,10 +117,10 @@ def test_vmap_equals_loop():
     params = task.labeled()
     u = jnp.array([0.3, -0.2])
     batched = _rollout_const(task, params, u, steps=3)
-    step = jax.jit(task.step)
+    step, reset = jax.jit(task.step), jax.jit(task.reset)
     for i in range(4):
         p = {"density": params["density"][i]}
-        s = task.reset(p, jax.random.PRNGKey(0))
+        s = reset(p, jax.random.PRNGKey(0))
         for _ in range(3):
             s = step(p, s, u)
         np.testing.assert_allclose(np.asarray(task.state_vector(s)), batched[-1, i], rtol=1e-5, atol=1e-6)

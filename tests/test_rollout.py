@@ -31,7 +31,10 @@ def lg(task):
 
 @pytest.fixture(scope="module")
 def sampler(task):
-    return jax.jit(lambda p, pol, key: sample(task, p, pol, key, 3, labeled=True))
+    """One compiled labeled sampler (3 samples per MDP); the noise scale is an argument so the
+    zero-noise test reuses the same program."""
+    run = jax.jit(lambda p, pol, key, scale: sample(task, p, pol, key, 3, labeled=True, noise_scale=scale))
+    return lambda p, pol, key, scale=1.0: run(p, pol, key, jnp.float32(scale))
 
 
 def test_shapes_and_determinism(task, lg, sampler):
@@ -48,25 +51,20 @@ def test_shapes_and_determinism(task, lg, sampler):
 def test_actions_follow_controller(task, lg, sampler):
     """Zero noise: u_t = K_t x_t + k_t exactly, and the true cost matches task.true_cost."""
     p = task.labeled()
-    tr = jax.jit(lambda p, pol, key: sample(task, p, pol, key, 2, labeled=True, noise_scale=0.0))(
-        p, lg, jax.random.PRNGKey(0))
+    tr = sampler(p, lg, jax.random.PRNGKey(0), 0.0)
     u_ref = np.einsum("mtux,mntx->mntu", np.asarray(lg.K), np.asarray(tr.x)) + np.asarray(lg.k)[:, None]
     np.testing.assert_allclose(np.asarray(tr.u), u_ref, rtol=1e-4, atol=1e-5)
     c = task.true_cost(tr.x[1, 0, 7], tr.u[1, 0, 7], 7)
     np.testing.assert_allclose(float(c), float(tr.cost[1, 0, 7]), rtol=1e-5)
 
 
-def test_unlabeled_samples_carry_no_cost(task, lg):
-    tr = jax.jit(lambda p, pol, key: sample(task, p, pol, key, 1, labeled=False))(
-        task.labeled(), lg, jax.random.PRNGKey(0))
-    assert tr.cost is None
-
-
-def test_network_policy(task):
+def test_network_policy_and_unlabeled_samples_carry_no_cost(task):
     net = MLP(out_dim=task.dU)
     params = net.init(jax.random.PRNGKey(0), jnp.zeros(task.dX))
     pol = NetworkPolicy(params=params, var=jnp.full((task.dU,), 0.1), apply_fn=net.apply)
-    tr = jax.jit(lambda p, pol, key: sample(task, p, pol, key, 2))(task.labeled(), pol, jax.random.PRNGKey(0))
+    tr = jax.jit(lambda p, pol, key: sample(task, p, pol, key, 2, labeled=False))(
+        task.labeled(), pol, jax.random.PRNGKey(0))
+    assert tr.cost is None
     assert tr.x.shape == (4, 2, task.T, task.dX)
     assert np.all(np.isfinite(np.asarray(tr.x)))
 
