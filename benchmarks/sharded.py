@@ -95,7 +95,7 @@ import numpy as np  # noqa: E402
 
 import experiments  # noqa: E402
 from benchmarks import common  # noqa: E402
-from s3g_jax import envs, parallel  # noqa: E402
+from s3g_jax import envs, linalg, parallel  # noqa: E402
 from s3g_jax.algo import mdgps, methods  # noqa: E402
 from s3g_jax.algo import s3g as s3g_lib  # noqa: E402
 
@@ -351,7 +351,7 @@ def main(argv=None):
         a, b = results["sharded"], results["one_device"]
         results["speedup_per_seed"] = b["per_seed_s"] / a["per_seed_s"]
     common.finish("sharded", args, info, t_start, markdown, title="Sharded seeds", log=log, task=TASK,
-                  matmul_precision=os.environ.get("S3G_JAX_MATMUL_PRECISION", "highest"),
+                  matmul_precision=linalg.matmul_precision(),
                   sizes={"M": M, "N": conf.s3g.num_samples, "T": task.T, "seeds": S, "baseline_seeds": B,
                          "capacity_iterations": its, "sample_capacity": algo.sample_capacity,
                          "proposal_capacity": algo.proposal_capacity, "ioc_iterations": conf.ioc.iterations,

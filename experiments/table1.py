@@ -56,7 +56,7 @@ def _cells(task_name, cols, result_of):
     for m in cols:
         r = result_of(m)
         n = None if r is None else len(r.get("per_seed", []))
-        note = "" if r is None or n is None or n == len(seeds_of(result_of)) else f" ({n} seed{'s' if n > 1 else ''})"
+        note = "" if r is None or n == len(seeds_of(result_of)) else f" ({n} seed{'s' if n > 1 else ''})"
         cells.append("-" if r is None else f"{r['mean']:.0f} ± {r['std']:.0f}%{note}")
         if m in METHODS:
             cells.append(f"{PAPER[task_name][METHODS.index(m)]}%")

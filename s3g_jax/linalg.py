@@ -23,6 +23,11 @@ import jax.numpy as jnp
 Array = jax.Array
 
 
+def matmul_precision() -> str:
+    """The precision :func:`full_precision` traces with: ``$S3G_JAX_MATMUL_PRECISION`` or "highest"."""
+    return os.environ.get("S3G_JAX_MATMUL_PRECISION", "highest")
+
+
 def full_precision(fn):
     """``fn`` traced with float32 matrix products at full precision.
 
@@ -40,7 +45,7 @@ def full_precision(fn):
 
     @functools.wraps(fn)
     def wrapped(*args, **kwargs):
-        precision = os.environ.get("S3G_JAX_MATMUL_PRECISION", "highest")
+        precision = matmul_precision()
         if precision == "default":
             return fn(*args, **kwargs)
         with jax.default_matmul_precision(precision):

@@ -38,10 +38,10 @@ import numpy as np
 import optax
 
 from s3g_jax import rollout
-from s3g_jax.linalg import full_precision
 from s3g_jax.control import dynamics as dyn_lib
 from s3g_jax.control import lqg, quadratize, step_size
 from s3g_jax.envs.base import Task
+from s3g_jax.linalg import full_precision
 from s3g_jax.policy import distill as distill_lib
 from s3g_jax.policy import linearize as linearize_lib
 from s3g_jax.policy import networks

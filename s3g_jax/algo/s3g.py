@@ -31,9 +31,9 @@ import jax.numpy as jnp
 import optax
 
 from s3g_jax import rollout
-from s3g_jax.linalg import full_precision
 from s3g_jax.algo import mdgps
 from s3g_jax.envs.base import Task
+from s3g_jax.linalg import full_precision
 from s3g_jax.reward import cost_net, ioc
 from s3g_jax.types import LinearGaussianPolicy, NetworkPolicy, Trajectories
 

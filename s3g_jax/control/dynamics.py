@@ -31,7 +31,6 @@ import chex
 import jax
 import jax.numpy as jnp
 
-from s3g_jax.linalg import full_precision
 from s3g_jax import linalg
 from s3g_jax.control import gmm as gmm_lib
 from s3g_jax.types import LinearDynamics
@@ -73,7 +72,7 @@ def transition_points(x: Array, u: Array) -> Array:
     return jnp.concatenate([x[:, :-1], u[:, :-1], x[:, 1:]], axis=-1)
 
 
-@full_precision
+@linalg.full_precision
 def update_prior(prior: Optional[DynamicsPrior], key: Array, x: Array, u: Array, num_clusters: int,
                  num_iters: int, capacity: int = DEFAULT_CAPACITY, fresh: Optional[Array] = None) -> DynamicsPrior:
     """Add this iteration's trajectories to the prior and refit its mixture by EM.
@@ -118,8 +117,8 @@ def update_prior(prior: Optional[DynamicsPrior], key: Array, x: Array, u: Array,
     else:
         gmm0 = prior.gmm
         n_init = jnp.asarray(prior.n_init, dtype)
-        if fresh is not None:
-            gmm0 = jax.tree.map(lambda a, b_: jnp.where(fresh, a, b_), gmm_lib.init(key, points, k, point_w), gmm0)
+        if fresh is not None:  # a cond: an unbatched call initialises only when fresh
+            gmm0 = jax.lax.cond(fresh, lambda: gmm_lib.init(key, points, k, point_w), lambda: prior.gmm)
             n_init = jnp.where(fresh, jnp.sum(point_w), n_init)
     mixture, _ = gmm_lib.fit(points, gmm0, num_iters, point_w)
 
@@ -215,7 +214,7 @@ def posterior(points: Array, mu0: Optional[Array] = None, phi: Optional[Array] =
     return mu, _sym(sigma)
 
 
-@full_precision
+@linalg.full_precision
 def fit(x: Array, u: Array, prior: Optional[DynamicsPrior] = None, regularization: float = 1e-6,
         strength: float = 1.0, initial_state_var: float = 1e-6) -> LinearDynamics:
     """Fit time-varying linear-Gaussian dynamics to N trajectories of one condition.

@@ -31,7 +31,6 @@ import chex
 import jax
 import jax.numpy as jnp
 
-from s3g_jax.linalg import full_precision
 from s3g_jax import linalg
 
 Array = jax.Array
@@ -155,7 +154,7 @@ def init(key: Array, points: Array, num_clusters: int, weights: Optional[Array] 
     return init_from_assignment(points, assignment, num_clusters, weights)
 
 
-@full_precision
+@linalg.full_precision
 def em_step(gmm: GMM, points: Array, weights: Optional[Array] = None) -> tuple[GMM, Array]:
     """One EM iteration. Returns (updated mixture, log-likelihood of the INPUT mixture).
 
@@ -184,7 +183,7 @@ def em_step(gmm: GMM, points: Array, weights: Optional[Array] = None) -> tuple[G
     return GMM(mu, sigma, logmass), ll
 
 
-@full_precision
+@linalg.full_precision
 def fit(points: Array, gmm_init: GMM, num_iters: int,
         weights: Optional[Array] = None) -> tuple[GMM, Array]:
     """EM with a fixed number of iterations, warm-started from ``gmm_init``.

@@ -30,7 +30,6 @@ import chex
 import jax
 import jax.numpy as jnp
 
-from s3g_jax.linalg import full_precision
 from s3g_jax import linalg
 from s3g_jax.types import LinearDynamics, LinearGaussianPolicy, QuadraticCost, symmetrize
 
@@ -149,7 +148,7 @@ def _riccati(dynamics: LinearDynamics, mcost: QuadraticCost) -> tuple[LinearGaus
     return LinearGaussianPolicy(gain, bias, cov), jnp.all(ok)
 
 
-@full_precision
+@linalg.full_precision
 def backward_with_status(dynamics: LinearDynamics, cost: QuadraticCost,
                          reference: Optional[LinearGaussianPolicy], eta,
                          entropy_weight) -> tuple[LinearGaussianPolicy, Array]:
@@ -163,14 +162,14 @@ def backward_with_status(dynamics: LinearDynamics, cost: QuadraticCost,
     return _riccati(dynamics, modified_cost(cost, reference, eta, entropy_weight))
 
 
-@full_precision
+@linalg.full_precision
 def backward(dynamics: LinearDynamics, cost: QuadraticCost, reference: Optional[LinearGaussianPolicy],
              eta, entropy_weight) -> LinearGaussianPolicy:
     """LQG backward pass (see module docstring); the policy of ``backward_with_status``."""
     return backward_with_status(dynamics, cost, reference, eta, entropy_weight)[0]
 
 
-@full_precision
+@linalg.full_precision
 def forward(dynamics: LinearDynamics, policy: LinearGaussianPolicy) -> tuple[Array, Array]:
     """State-action marginals of the controller under the dynamics.
 
@@ -233,7 +232,7 @@ def kl_per_step(mean: Array, cov: Array, policy: LinearGaussianPolicy,
     return _kl_steps(mean, cov, policy, reference, _reference_stats(reference))
 
 
-@full_precision
+@linalg.full_precision
 def kl(mean: Array, cov: Array, policy: LinearGaussianPolicy, reference: LinearGaussianPolicy) -> Array:
     """sum_t max(0, KL_t) of ``kl_per_step`` (reference 4.4, ``traj_distr_kl``). Returns a scalar."""
     return jnp.sum(jnp.maximum(kl_per_step(mean, cov, policy, reference), 0.0))
@@ -254,7 +253,7 @@ def _geomean(a: Array, b: Array) -> Array:
     return jnp.exp(0.5 * (jnp.log(a) + jnp.log(b)))
 
 
-@full_precision
+@linalg.full_precision
 def solve_with_info(dynamics: LinearDynamics, cost: QuadraticCost, reference: LinearGaussianPolicy,
                     kl_bound, eta_init, entropy_weight, min_eta=1e-4, max_eta=1e16,
                     max_rounds: int = MAX_ROUNDS) -> tuple[LinearGaussianPolicy, Array, Array, dict]:
@@ -326,7 +325,7 @@ def solve_with_info(dynamics: LinearDynamics, cost: QuadraticCost, reference: Li
     return state["policy"], state["best_eta"], state["best_kl"], info
 
 
-@full_precision
+@linalg.full_precision
 def solve(dynamics: LinearDynamics, cost: QuadraticCost, reference: LinearGaussianPolicy, kl_bound,
           eta_init, entropy_weight, min_eta=1e-4, max_eta=1e16) -> tuple[LinearGaussianPolicy, Array, Array]:
     """KL-constrained C-step. Returns (policy, eta, kl); see ``solve_with_info``."""

@@ -19,7 +19,6 @@ import chex
 import jax
 import jax.numpy as jnp
 
-from s3g_jax.linalg import full_precision
 from s3g_jax import linalg
 
 from s3g_jax.types import LinearGaussianPolicy, symmetrize
@@ -71,7 +70,7 @@ def _fit_step(x_t: Array, u_t: Array, prior_t: Optional[tuple], regularization: 
     return _condition(mu, symmetrize(sigma), dX, regularization)
 
 
-@full_precision
+@linalg.full_precision
 def linearize(x: Array, mean_u: Array, policy_var: Array, prior: Optional[tuple] = None,
               regularization: float = 1e-8) -> LinearGaussianPolicy:
     """Time-varying LG fit of the policy mean on the samples of one condition.
@@ -110,7 +109,7 @@ def linearize(x: Array, mean_u: Array, policy_var: Array, prior: Optional[tuple]
     return LinearGaussianPolicy(K, k, cov)
 
 
-@full_precision
+@linalg.full_precision
 def linearize_jacobian(apply_fn: Callable, params: PyTree, obs_fn: Optional[Callable],
                        x: Array, policy_var: Array) -> LinearGaussianPolicy:
     """Jacobian-based local LG approximation of the policy.

@@ -28,7 +28,6 @@ import chex
 import jax
 import jax.numpy as jnp
 
-from s3g_jax.linalg import full_precision
 from s3g_jax import linalg
 import optax
 
@@ -95,7 +94,7 @@ def _check_mixture_args(x: Array, u: Array, proposals: LinearGaussianPolicy, pro
     return N
 
 
-@full_precision
+@linalg.full_precision
 def trajectory_log_density(x: Array, u: Array, proposals: LinearGaussianPolicy,
                            proposal_counts: Array) -> Array:
     """log q(tau) of each trajectory under the count-weighted mixture of LG controllers.
@@ -133,7 +132,7 @@ def trajectory_log_density(x: Array, u: Array, proposals: LinearGaussianPolicy,
 LOG_Q_BLOCK_ELEMENTS = 1 << 22
 
 
-@full_precision
+@linalg.full_precision
 def mixture_log_sum(x: Array, u: Array, proposals: LinearGaussianPolicy, proposal_counts: Array,
                     block_size: int | None = None) -> Array:
     """Unnormalised mixture log density of each trajectory:
@@ -313,7 +312,7 @@ def append(archive: SampleArchive, obs: PyTree, u: Array, x: Array,
                          archive.count + n)
 
 
-@full_precision
+@linalg.full_precision
 def refresh_log_q(archive: SampleArchive, proposals: LinearGaussianPolicy,
                   proposal_counts: Array) -> SampleArchive:
     """Recompute log q of every entry under the current proposal mixture.
@@ -327,7 +326,7 @@ def refresh_log_q(archive: SampleArchive, proposals: LinearGaussianPolicy,
     return archive._replace(log_q=jnp.where(archive.valid, lq, 0.0))
 
 
-@full_precision
+@linalg.full_precision
 def update_log_q(archive: SampleArchive, proposals: LinearGaussianPolicy, proposal_counts: Array,
                  new_proposals: Array, num_new: int, block_size: int | None = None) -> SampleArchive:
     """:func:`refresh_log_q` done incrementally, for a mixture that only gains components.
