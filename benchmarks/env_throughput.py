@@ -60,15 +60,18 @@ def task_names() -> List[str]:
 
 
 def make_task(name: str):
-    """A registered task; ``NAME@untuned`` gives the obstacle or cheetah model with MuJoCo's default
-    solver settings and all-pairs collision, for the before/after comparison of the MJX tuning."""
+    """A registered task; ``NAME@untuned`` gives the model with MuJoCo's default solver settings
+    (and, for obstacle and cheetah, all-pairs collision), for the before/after comparison of the
+    MJX tuning."""
     if name.endswith("@untuned"):
         import dataclasses
 
         from s3g_jax.envs.cheetah import make_cheetah_jump
         from s3g_jax.envs.obstacle import make_obstacle
+        from s3g_jax.envs.reacher import make_reacher_mass, make_reacher_vision
 
-        base = {"obstacle": make_obstacle, "cheetah_jump": make_cheetah_jump}[name.split("@")[0]]
+        base = {"obstacle": make_obstacle, "cheetah_jump": make_cheetah_jump, "reacher_mass": make_reacher_mass,
+                "reacher_vision": make_reacher_vision}[name.split("@")[0]]
         return dataclasses.replace(base(tuned=False), name=name)
     try:
         from s3g_jax.envs import make

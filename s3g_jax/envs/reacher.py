@@ -25,12 +25,20 @@ CAPSULE_VOLUME = np.pi * 0.01**2 * 0.1 + 4.0 / 3.0 * np.pi * 0.01**3  # one link
 LINK_LENGTHS = (0.1, 0.11)  # shoulder-elbow, elbow-fingertip: reach 0.21 m
 
 
-def reacher_xml(target=MASS_TARGET, target_half=0.01, target_rgba="0.9 0.1 0.1 1") -> str:
+def reacher_xml(target=MASS_TARGET, target_half=0.01, target_rgba="0.9 0.1 0.1 1", tuned: bool = True) -> str:
+    """The MJCF. The only constraints are the joint limits; ``tuned`` caps MuJoCo's Newton
+    solver at 2 iterations (4 line-search steps) instead of 100 (50): under ``vmap`` MJX runs
+    every MDP to the slowest one's count, which made the constraint solve about two thirds of
+    an MJX step (3x the closed-loop throughput at 256 MDPs on 2 CPU cores). Newton converges
+    in two iterations on this 2-joint arm: pushed into its limits for 250 substeps the capped
+    and the default solver part by 2e-4 rad (native MuJoCo); 4 CG iterations part by 2e-5
+    rad but MJX's and MuJoCo's CG then differ by 2e-3 in joint velocity."""
     tx, ty, tz = target
+    solver = ' iterations="2" ls_iterations="4"' if tuned else ""
     return f"""
 <mujoco model="reacher">
   <compiler angle="radian" inertiafromgeom="true"/>
-  <option timestep="0.01" integrator="RK4" gravity="0 0 -9.81" jacobian="sparse">
+  <option timestep="0.01" integrator="RK4" gravity="0 0 -9.81" jacobian="sparse"{solver}>
     <flag contact="disable"/>
   </option>
   <visual><global offwidth="640" offheight="480"/></visual>
@@ -121,8 +129,8 @@ _HEAVY = [6.25, 6.375, 6.5, 6.625, 6.75, 6.875, 7.0, 7.125, 7.25, 7.375, 7.5, 7.
 MASS_TEST = sorted(set(MASS_UNLABELED) | {float(10.0**p) for p in _HEAVY})
 
 
-def make_reacher_mass() -> Task:
-    xml = reacher_xml()
+def make_reacher_mass(tuned: bool = True) -> Task:
+    xml = reacher_xml(tuned=tuned)
     import mujoco
 
     m = mujoco.MjModel.from_xml_string(xml)
@@ -194,8 +202,8 @@ def vision_obs(x, image):
     return {"state": x[ROBOT_IDX], "image": image}
 
 
-def make_reacher_vision() -> Task:
-    xml = reacher_xml(target=(0.0, 0.0, 0.01), target_half=0.02, target_rgba="1 1 1 1")
+def make_reacher_vision(tuned: bool = True) -> Task:
+    xml = reacher_xml(target=(0.0, 0.0, 0.01), target_half=0.02, target_rgba="1 1 1 1", tuned=tuned)
     import mujoco
 
     m = mujoco.MjModel.from_xml_string(xml)
