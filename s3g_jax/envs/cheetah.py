@@ -32,8 +32,14 @@ QVEL0 = np.array([-0.08228, -0.08543, 0.09761, -0.1383, -0.09925, -0.05611, -0.0
 
 
 def cheetah_xml(tuned: bool = True) -> str:
+    """The MJCF. ``tuned`` (for MJX): CG with 4 iterations and 4 line-search steps, the sparse
+    Jacobian, and explicit contact pairs (body geoms against floor and wall only); the untuned
+    variant keeps MuJoCo's default solver and all-pairs collision. Against a converged solve
+    (CG, 100 iterations, 50 line-search steps) over random controls the tuned model's joint
+    positions part by a median 0.06 within 25 control steps (0.09 with 8 line-search steps,
+    which Table 1's cheetah runs used); the line search was a third of an MJX step."""
     if tuned:
-        option = 'iterations="4" ls_iterations="8" solver="CG" jacobian="sparse"'
+        option = 'iterations="4" ls_iterations="4" solver="CG" jacobian="sparse"'
         geom_default = 'contype="0" conaffinity="0"'
         pairs = "\n".join(
             f'    <pair geom1="{o}" geom2="{g}"/>' for o in ("floor", "wall") for g in BODY_GEOMS
