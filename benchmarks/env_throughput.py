@@ -62,25 +62,17 @@ def task_names() -> List[str]:
 def make_task(name: str):
     """A registered task; ``NAME@untuned`` gives the model with MuJoCo's default solver settings
     (and, for obstacle and cheetah, all-pairs collision), for the before/after comparison of the
-    MJX tuning."""
-    if name.endswith("@untuned"):
-        import dataclasses
+    MJX tuning: the registered factory called with ``tuned=False``."""
+    import dataclasses
 
-        from s3g_jax.envs.cheetah import make_cheetah_jump
-        from s3g_jax.envs.obstacle import make_obstacle
-        from s3g_jax.envs.reacher import make_reacher_mass, make_reacher_vision
+    from s3g_jax import envs
 
-        base = {"obstacle": make_obstacle, "cheetah_jump": make_cheetah_jump, "reacher_mass": make_reacher_mass,
-                "reacher_vision": make_reacher_vision}[name.split("@")[0]]
-        return dataclasses.replace(base(tuned=False), name=name)
-    try:
-        from s3g_jax.envs import make
-
-        return make(name)
-    except ImportError:
-        from s3g_jax.envs.reacher import make_reacher_mass, make_reacher_vision
-
-        return {"reacher_mass": make_reacher_mass, "reacher_vision": make_reacher_vision}[name]()
+    base, _, variant = name.partition("@")
+    if not variant:
+        return envs.make(name)
+    if variant != "untuned":
+        raise ValueError(f"task {name!r}: the only variant is NAME@untuned")
+    return dataclasses.replace(envs.factory(base)(tuned=False), name=name)
 
 
 def cycled_params(task, n: int) -> Dict[str, jax.Array]:

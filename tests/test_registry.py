@@ -48,6 +48,17 @@ def test_register_errors(task):
         registry.register_task("point_damping_x", lambda: task, config={"rl": 1})
     with pytest.raises(ValueError, match="unknown task"):
         registry.config("no_such_task")
+    with pytest.raises(ValueError, match="unknown task 'no_such_task'"):
+        envs.factory("no_such_task")
+
+
+def test_factory_builds_the_untuned_models():
+    """envs.factory gives the registered factory; the built-in ones take tuned=False (MuJoCo's
+    default solver settings), which make() never builds."""
+    for name in ("obstacle", "reacher_mass", "reacher_vision", "cheetah_jump"):
+        tuned, untuned = envs.make(name), envs.factory(name)(tuned=False)
+        assert untuned is not tuned and untuned.xml != tuned.xml and untuned.dX == tuned.dX
+        assert "ls_iterations" in tuned.xml and "ls_iterations" not in untuned.xml
 
 
 def test_default_config_for_a_task_without_one(task):

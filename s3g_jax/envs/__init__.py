@@ -28,12 +28,18 @@ def names() -> List[str]:
     return list(_REGISTRY)
 
 
-def make(name: str) -> Task:
-    """The task called ``name`` (built once, then shared)."""
+def factory(name: str) -> Callable[..., Task]:
+    """The factory registered under ``name`` (the built-in ones take ``tuned=False`` for the model
+    with MuJoCo's default solver settings)."""
     if name not in _REGISTRY:
         raise ValueError(f"unknown task {name!r}; known tasks: {', '.join(names())}")
+    return _REGISTRY[name]
+
+
+def make(name: str) -> Task:
+    """The task called ``name`` (built once, then shared)."""
     if name not in _CACHE:
-        _CACHE[name] = _REGISTRY[name]()
+        _CACHE[name] = factory(name)()
     return _CACHE[name]
 
 
@@ -50,4 +56,4 @@ def _builtin() -> None:
 
 _builtin()
 
-__all__ = ["EnvState", "Task", "make", "names", "register"]
+__all__ = ["EnvState", "Task", "factory", "make", "names", "register"]
