@@ -60,16 +60,15 @@ def _two_pass_update(params, opt_state, optimizer, fns, demos, samples, key, num
     """``ioc.ioc_update`` with :func:`_two_pass_terms`."""
     grad_fn = jax.value_and_grad(_two_pass_terms, has_aux=True)
 
-    def step(carry, k):
+    def step(carry, idx):
         p, o = carry
-        kd, ks = jax.random.split(k)
-        d = ioc._gather(demos, ioc.sample_indices(kd, demos.valid, bd))
-        s = ioc._gather(samples, ioc.sample_indices(ks, samples.valid, bs))
+        d, s = ioc._gather(demos, idx[0]), ioc._gather(samples, idx[1])
         (_, m), g = grad_fn(p, fns, d, s, mono_weight)
         upd, o = optimizer.update(g, o, p)
         return (optax.apply_updates(p, upd), o), m
 
-    (params, opt_state), m = jax.lax.scan(step, (params, opt_state), jax.random.split(key, num_steps))
+    idx = ioc.draw_minibatches(key, demos.valid, samples.valid, num_steps, bd, bs)
+    (params, opt_state), m = jax.lax.scan(step, (params, opt_state), idx)
     return params, opt_state, m
 
 

@@ -48,12 +48,19 @@ class _Quadratic(nn.Module):
 
     dim: int
 
-    @nn.compact
+    def setup(self):
+        self.A = self.param("A", lambda key, shape: jnp.eye(shape[0], dtype=jnp.float32), (self.dim, self.dim))
+        self.b = self.param("b", nn.initializers.zeros, (self.dim,))
+
     def __call__(self, phi: Array) -> Array:
-        A = self.param("A", lambda key, shape: jnp.eye(shape[0], dtype=jnp.float32),
-                       (self.dim, self.dim))
-        b = self.param("b", nn.initializers.zeros, (self.dim,))
-        z = A @ phi + b
+        z = self.A @ phi + self.b
+        return jnp.sum(jnp.square(z))
+
+    def of_affine(self, h: Array, W: Array, c: Array) -> Array:
+        """q(h W + c) for phi = h W + c (h [dH], W [dH, dim], c [dim]), with A folded in:
+        A phi + b = h (W A^T) + (A c + b). Under vmap over h the [dH, dim] product W A^T is
+        formed once, so each row costs one matrix-vector product less than q(phi)."""
+        z = h @ (W @ self.A.T) + (self.A @ c + self.b)
         return jnp.sum(jnp.square(z))
 
 
@@ -63,13 +70,27 @@ class _FeatureMLP(nn.Module):
     init_std: float
 
     @nn.compact
-    def __call__(self, o: Array) -> Array:
+    def __call__(self, o: Array, last_hidden: bool = False) -> Array:
+        """phi(o) [feature_dim]; with ``last_hidden`` the last hidden layer's output instead
+        (only once the parameters exist: the final layer is then not applied)."""
         h = jnp.asarray(o, jnp.float32)
         for i, width in enumerate(self.hidden):
             h = nn.relu(nn.Dense(width, kernel_init=nn.initializers.normal(self.init_std),
                                  bias_init=nn.initializers.zeros, name=f"hidden_{i}")(h))
+        if last_hidden:
+            return h
         return nn.Dense(self.feature_dim, kernel_init=nn.initializers.normal(self.init_std),
                         bias_init=nn.initializers.zeros, name="feat")(h)
+
+
+def _quadratic_of_features(module: nn.Module, x: Array) -> Array:
+    """||A phi(x) + b||^2 of ``module.phi`` (a _FeatureMLP) and ``module.quad`` (a _Quadratic),
+    with A folded into phi's final layer (:meth:`_Quadratic.of_affine`): the same value as
+    ``module.quad(module.phi(x))`` to float32 rounding, one [dH, dim] product cheaper per row."""
+    if module.is_initializing():
+        return module.quad(module.phi(x))
+    feat = module.phi.variables["params"]["feat"]
+    return module.quad.of_affine(module.phi(x, last_hidden=True), feat["kernel"], feat["bias"])
 
 
 def _freeze_fields(module: nn.Module) -> None:
@@ -114,7 +135,7 @@ class CostNet(nn.Module):
         return self.phi(o)
 
     def quadratic(self, o: Array) -> Array:
-        return self.quad(self.phi(o))
+        return _quadratic_of_features(self, o)
 
     def parts(self, o: Array, u: Array) -> tuple[Array, Array]:
         """(||A phi(o) + b||^2, sum_j wu_j u_j^2): c(o, u) is their sum."""
@@ -149,15 +170,18 @@ class VisionCostNet(nn.Module):
         self.phi = _FeatureMLP(tuple(self.hidden), self.feature_dim, self.init_std)
         self.quad = _Quadratic(self.feature_dim)
 
-    def features(self, o: dict) -> Array:
+    def _phi_input(self, o: dict) -> Array:
         img_feats = self.trunk(o["image"])
         if not self.train_conv:
             img_feats = jax.lax.stop_gradient(img_feats)
         state = jnp.asarray(o["state"], jnp.float32)
-        return self.phi(jnp.concatenate([state, img_feats], axis=-1))
+        return jnp.concatenate([state, img_feats], axis=-1)
+
+    def features(self, o: dict) -> Array:
+        return self.phi(self._phi_input(o))
 
     def quadratic(self, o: dict) -> Array:
-        return self.quad(self.features(o))
+        return _quadratic_of_features(self, self._phi_input(o))
 
     def parts(self, o: dict, u: Array) -> tuple[Array, Array]:
         """(||A phi(o) + b||^2, sum_j wu_j u_j^2): c(o, u) is their sum."""

@@ -384,14 +384,29 @@ def update_log_q(archive: SampleArchive, proposals: LinearGaussianPolicy, propos
     return archive._replace(log_q=jnp.where(archive.valid, log_q, 0.0))
 
 
-def sample_indices(key: Array, valid: Array, n: int) -> Array:
-    """n indices drawn uniformly with replacement among the valid entries ([cap] bool).
+def sample_indices(key: Array, valid: Array, n: int | tuple[int, ...]) -> Array:
+    """Indices drawn uniformly with replacement among the valid entries ([cap] bool).
 
-    Invalid entries are never drawn (they have probability exactly 0). At least one
-    entry must be valid.
+    ``n``: how many (an int gives [n], a tuple that shape). Invalid entries are never drawn
+    (they have probability exactly 0). At least one entry must be valid.
     """
     logits = jnp.where(valid, 0.0, -jnp.inf)
-    return jax.random.categorical(key, logits, shape=(n,))
+    shape = (n,) if isinstance(n, int) else tuple(n)
+    return jax.random.categorical(key, logits, shape=shape)
+
+
+def draw_minibatches(key: Array, demo_valid: Array, sample_valid: Array, num_steps: int,
+                     demo_batch_size: int, sample_batch_size: int) -> tuple[Array, Array]:
+    """The archive indices of every step of :func:`ioc_update`, drawn in one call.
+
+    Returns (demo_idx [num_steps, demo_batch_size], sample_idx [num_steps, sample_batch_size]),
+    uniform with replacement among each archive's valid entries. Drawing them all before
+    the loop (one categorical over the archive per archive, not one per step) keeps the
+    random-number work out of the sequential Adam steps.
+    """
+    kd, ks = jax.random.split(key)
+    return (sample_indices(kd, demo_valid, (num_steps, demo_batch_size)),
+            sample_indices(ks, sample_valid, (num_steps, sample_batch_size)))
 
 
 def _gather(archive: SampleArchive, idx: Array) -> IOCBatch:
@@ -410,8 +425,9 @@ def ioc_update(cost_params: PyTree, opt_state: PyTree, optimizer: optax.Gradient
                mono_weight: float = 100.0) -> tuple[PyTree, PyTree, dict]:
     """``num_steps`` Adam steps on :func:`ioc_loss`, inside ``lax.scan``.
 
-    Each step draws demo_batch_size demos and sample_batch_size samples with replacement
-    from the valid entries of the two archives; the partition set of the step is the demo
+    Each step takes demo_batch_size demos and sample_batch_size samples, drawn with
+    replacement from the valid entries of the two archives (all steps' indices at once, by
+    :func:`draw_minibatches`); the partition set of the step is the demo
     minibatch together with the sample minibatch, each with its stored log q.
 
     Args:
@@ -428,15 +444,13 @@ def ioc_update(cost_params: PyTree, opt_state: PyTree, optimizer: optax.Gradient
     chex.assert_rank([demos.valid, samples.valid], 1)
     grad_fn = jax.value_and_grad(_ioc_terms, has_aux=True)
 
-    def step(carry, step_key):
+    def step(carry, idx):
         params, opt_state = carry
-        kd, ks = jax.random.split(step_key)
-        d = _gather(demos, sample_indices(kd, demos.valid, demo_batch_size))
-        s = _gather(samples, sample_indices(ks, samples.valid, sample_batch_size))
+        d, s = _gather(demos, idx[0]), _gather(samples, idx[1])
         (_, metrics), grads = grad_fn(params, cost_fns, d, s, mono_weight)
         updates, opt_state = optimizer.update(grads, opt_state, params)
         return (optax.apply_updates(params, updates), opt_state), metrics
 
-    (cost_params, opt_state), metrics = jax.lax.scan(
-        step, (cost_params, opt_state), jax.random.split(key, num_steps))
+    idx = draw_minibatches(key, demos.valid, samples.valid, num_steps, demo_batch_size, sample_batch_size)
+    (cost_params, opt_state), metrics = jax.lax.scan(step, (cost_params, opt_state), idx)
     return cost_params, opt_state, metrics
