@@ -265,6 +265,31 @@ def test_sample_indices_never_draw_invalid():
     assert set(np.unique(np.asarray(idx)).tolist()) == {3, 17, 49}
 
 
+def test_sample_indices_uniform_over_valid_entries():
+    # Random validity masks (including a wrapped ring buffer's all-valid one): every valid
+    # entry is drawn with frequency 1 / n_valid within binomial error, invalid ones never.
+    rng = np.random.default_rng(3)
+    draw = jax.jit(ioc.sample_indices, static_argnums=2)
+    for trial, p_valid in enumerate([0.1, 0.5, 1.0]):
+        valid = rng.random(40) < p_valid
+        valid[rng.integers(40)] = True
+        n = 200 * 40
+        idx = np.asarray(draw(jax.random.key(trial), jnp.asarray(valid), (n // 8, 8)))
+        assert idx.shape == (n // 8, 8)
+        freq = np.bincount(idx.ravel(), minlength=40) / n
+        assert np.all(freq[~valid] == 0.0)
+        p = 1.0 / valid.sum()
+        np.testing.assert_array_less(np.abs(freq[valid] - p), 5 * np.sqrt(p * (1 - p) / n) + 1e-12)
+
+
+def test_draw_minibatches_shapes_and_validity():
+    dv = jnp.zeros(10, bool).at[:4].set(True)
+    sv = jnp.zeros(30, bool).at[5:9].set(True)
+    di, si = jax.jit(ioc.draw_minibatches, static_argnums=(3, 4, 5))(jax.random.key(1), dv, sv, 7, 3, 2)
+    assert di.shape == (7, 3) and si.shape == (7, 2)
+    assert np.all(np.asarray(dv)[np.asarray(di)]) and np.all(np.asarray(sv)[np.asarray(si)])
+
+
 def test_refresh_log_q():
     T, dU, dX = 3, 2, 2
     props = _random_proposals(3, 2, T, dU, dX)

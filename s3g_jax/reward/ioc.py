@@ -389,10 +389,17 @@ def sample_indices(key: Array, valid: Array, n: int | tuple[int, ...]) -> Array:
 
     ``n``: how many (an int gives [n], a tuple that shape). Invalid entries are never drawn
     (they have probability exactly 0). At least one entry must be valid.
+
+    A rank r is drawn uniformly below the number of valid entries and mapped to the r-th
+    valid entry by a binary search in the running count of valid entries: O(n log cap)
+    work and memory O(n + cap), where a categorical draw over the archive would cost
+    n x cap random numbers.
     """
-    logits = jnp.where(valid, 0.0, -jnp.inf)
+    chex.assert_rank(valid, 1)
     shape = (n,) if isinstance(n, int) else tuple(n)
-    return jax.random.categorical(key, logits, shape=shape)
+    running = jnp.cumsum(jnp.asarray(valid, jnp.int32))  # [cap]
+    rank = jax.random.randint(key, shape, 0, jnp.maximum(running[-1], 1))
+    return jnp.searchsorted(running, rank, side="right").astype(jnp.int32)
 
 
 def draw_minibatches(key: Array, demo_valid: Array, sample_valid: Array, num_steps: int,
