@@ -229,12 +229,15 @@ class IOCBatch(NamedTuple):
 
 def _ioc_terms(cost_params: PyTree, cost_fns: CostFns, demos: IOCBatch, samples: IOCBatch,
                mono_weight: float):
-    # One network pass over the demos gives both their costs and the regulariser's
-    # quadratic parts (cost_net.CostFns.trajectory_parts).
-    demo_steps, cq = jax.vmap(cost_fns.trajectory_parts, in_axes=(None, 0, 0))(cost_params, demos.obs, demos.u)
-    demo_costs = jnp.sum(demo_steps, axis=-1)
-    sample_costs = jax.vmap(cost_fns.trajectory_cost, in_axes=(None, 0, 0))(cost_params, samples.obs, samples.u)
-    part_costs = jnp.concatenate([demo_costs, sample_costs])
+    # One network pass over demos and samples together gives every trajectory's cost and the
+    # demos' quadratic parts for the regulariser (cost_net.CostFns.trajectory_parts): fewer,
+    # larger operations than a pass per set.
+    nd = demos.u.shape[0]
+    cat = lambda a, b: jnp.concatenate([a, b], axis=0)
+    steps, quad = jax.vmap(cost_fns.trajectory_parts, in_axes=(None, 0, 0))(
+        cost_params, jax.tree.map(cat, demos.obs, samples.obs), cat(demos.u, samples.u))
+    part_costs = jnp.sum(steps, axis=-1)
+    demo_costs, sample_costs, cq = part_costs[:nd], part_costs[nd:], quad[:nd]
     part_log_q = jnp.concatenate([demos.log_q, samples.log_q])
     nll = loss(demo_costs, part_costs, part_log_q)
     mono = monotonic_regularizer(cq)
