@@ -132,6 +132,42 @@ def test_gradients():
     assert float(jnp.abs(gp["params"]["quad"]["A"]).max()) > 0
 
 
+def _np_quadratic(p, o):
+    """||A phi(o) + b||^2 in float64 NumPy for any number of hidden layers."""
+    h = np.asarray(o, np.float64)
+    i = 0
+    while f"hidden_{i}" in p["phi"]:
+        h = np.maximum(h @ p["phi"][f"hidden_{i}"]["kernel"] + p["phi"][f"hidden_{i}"]["bias"], 0)
+        i += 1
+    z = p["quad"]["A"] @ (h @ p["phi"]["feat"]["kernel"] + p["phi"]["feat"]["bias"]) + p["quad"]["b"]
+    return float(z @ z)
+
+
+def test_parameter_gradients_match_finite_differences_for_any_widths():
+    # The cost is evaluated with hidden widths zero-padded to whole SIMD widths and A folded
+    # into the last layer; value and parameter gradient must equal the plain formula for
+    # widths that need padding (42, 20, 5) and one that does not (48).
+    rng = np.random.default_rng(11)
+    for hidden, feat_dim in [((42, 42), 42), ((48, 20), 7), ((5,), 3)]:
+        mod = C.CostNet(wu=WU, hidden=hidden, feature_dim=feat_dim, init_std=0.4)
+        params = jax.jit(mod.init)(jax.random.key(1), jnp.zeros(dO), jnp.zeros(dU))
+        params = jax.tree.map(lambda a: a + 0.3 * jnp.asarray(rng.normal(size=a.shape), jnp.float32), params)
+        fns = C.make_cost_fns(mod)
+        o = _randn(12, (dO,))
+        p64 = jax.tree.map(lambda a: np.asarray(a, np.float64), params["params"])
+        np.testing.assert_allclose(jax.jit(fns.quadratic_part)(params, o), _np_quadratic(p64, o), rtol=2e-5)
+        g = jax.jit(jax.grad(fns.quadratic_part))(params, o)["params"]
+        for _ in range(3):  # directional derivatives along random parameter directions
+            d = jax.tree.map(lambda a: rng.normal(size=a.shape), p64)
+            eps = 1e-5
+            plus = jax.tree.map(lambda a, b: a + eps * b, p64, d)
+            minus = jax.tree.map(lambda a, b: a - eps * b, p64, d)
+            fd = (_np_quadratic(plus, o) - _np_quadratic(minus, o)) / (2 * eps)
+            an = sum(float(np.sum(np.asarray(a, np.float64) * b))
+                     for a, b in zip(jax.tree.leaves(g), jax.tree.leaves(d)))
+            np.testing.assert_allclose(an, fd, rtol=1e-3, atol=1e-3)
+
+
 def test_vision_cost_net_frozen_and_finetuned():
     img = jnp.asarray(np.random.default_rng(7).uniform(size=(64, 80, 3)), jnp.float32)
     obs = {"image": img, "state": jnp.ones(10)}

@@ -64,6 +64,21 @@ class _Quadratic(nn.Module):
         return jnp.sum(jnp.square(z))
 
 
+# Hidden widths are padded with zero weights to a multiple of this inside the computation
+# (the parameters keep their shapes): the padded units are exactly 0 and get no gradient,
+# and the CPU's matrix products run faster on whole SIMD widths (42 -> 48 units: the cost
+# network's forward and backward pass about 25 % faster here, benchmarks/README.md).
+_PAD_TO = 16
+
+
+def _pad_amount(n: int) -> int:
+    return -n % _PAD_TO
+
+
+def _pad_matrix(W: Array, rows: int, cols: int) -> Array:
+    return jnp.pad(W, ((0, rows), (0, cols))) if rows or cols else W
+
+
 class _FeatureMLP(nn.Module):
     hidden: Sequence[int]
     feature_dim: int
@@ -71,16 +86,27 @@ class _FeatureMLP(nn.Module):
 
     @nn.compact
     def __call__(self, o: Array, last_hidden: bool = False) -> Array:
-        """phi(o) [feature_dim]; with ``last_hidden`` the last hidden layer's output instead
-        (only once the parameters exist: the final layer is then not applied)."""
+        """phi(o) [feature_dim]; with ``last_hidden`` the last hidden layer's output,
+        zero-padded to a multiple of ``_PAD_TO`` (only once the parameters exist: the final
+        layer is then not applied)."""
         h = jnp.asarray(o, jnp.float32)
-        for i, width in enumerate(self.hidden):
-            h = nn.relu(nn.Dense(width, kernel_init=nn.initializers.normal(self.init_std),
-                                 bias_init=nn.initializers.zeros, name=f"hidden_{i}")(h))
+        if self.is_initializing():
+            for i, width in enumerate(self.hidden):
+                h = nn.relu(nn.Dense(width, kernel_init=nn.initializers.normal(self.init_std),
+                                     bias_init=nn.initializers.zeros, name=f"hidden_{i}")(h))
+            return nn.Dense(self.feature_dim, kernel_init=nn.initializers.normal(self.init_std),
+                            bias_init=nn.initializers.zeros, name="feat")(h)
+        # The same layers on the stored parameters, hidden widths zero-padded (see _PAD_TO).
+        p = self.variables["params"]
+        pad_in = 0
+        for i in range(len(self.hidden)):
+            W, b = p[f"hidden_{i}"]["kernel"], p[f"hidden_{i}"]["bias"]
+            pad_out = _pad_amount(W.shape[1])
+            h = nn.relu(h @ _pad_matrix(W, pad_in, pad_out) + jnp.pad(b, (0, pad_out)))
+            pad_in = pad_out
         if last_hidden:
             return h
-        return nn.Dense(self.feature_dim, kernel_init=nn.initializers.normal(self.init_std),
-                        bias_init=nn.initializers.zeros, name="feat")(h)
+        return h @ _pad_matrix(p["feat"]["kernel"], pad_in, 0) + p["feat"]["bias"]
 
 
 def _quadratic_of_features(module: nn.Module, x: Array) -> Array:
@@ -90,7 +116,9 @@ def _quadratic_of_features(module: nn.Module, x: Array) -> Array:
     if module.is_initializing():
         return module.quad(module.phi(x))
     feat = module.phi.variables["params"]["feat"]
-    return module.quad.of_affine(module.phi(x, last_hidden=True), feat["kernel"], feat["bias"])
+    h = module.phi(x, last_hidden=True)  # [dH + padding]
+    W = feat["kernel"]
+    return module.quad.of_affine(h, _pad_matrix(W, h.shape[-1] - W.shape[0], 0), feat["bias"])
 
 
 def _freeze_fields(module: nn.Module) -> None:
