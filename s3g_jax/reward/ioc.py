@@ -410,9 +410,9 @@ def draw_minibatches(key: Array, demo_valid: Array, sample_valid: Array, num_ste
     """The archive indices of every step of :func:`ioc_update`, drawn in one call.
 
     Returns (demo_idx [num_steps, demo_batch_size], sample_idx [num_steps, sample_batch_size]),
-    uniform with replacement among each archive's valid entries. Drawing them all before
-    the loop (one categorical over the archive per archive, not one per step) keeps the
-    random-number work out of the sequential Adam steps.
+    uniform with replacement among each archive's valid entries (:func:`sample_indices`).
+    Drawing them all before the loop keeps the random-number work out of the sequential
+    Adam steps.
     """
     kd, ks = jax.random.split(key)
     return (sample_indices(kd, demo_valid, (num_steps, demo_batch_size)),
