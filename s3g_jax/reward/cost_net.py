@@ -66,8 +66,9 @@ class _Quadratic(nn.Module):
 
 # Hidden widths are padded with zero weights to a multiple of this inside the computation
 # (the parameters keep their shapes): the padded units are exactly 0 and get no gradient,
-# and the CPU's matrix products run faster on whole SIMD widths (42 -> 48 units: the cost
-# network's forward and backward pass about 25 % faster here, benchmarks/README.md).
+# and the CPU's matrix products run faster on whole SIMD widths (42 -> 48 units: a bare
+# 500-row forward and backward pass 0.21 -> 0.16 ms here, the whole reward update about 6 %
+# faster, benchmarks/README.md).
 _PAD_TO = 16
 
 
@@ -79,6 +80,21 @@ def _pad_matrix(W: Array, rows: int, cols: int) -> Array:
     return jnp.pad(W, ((0, rows), (0, cols))) if rows or cols else W
 
 
+class _Dense(nn.Module):
+    """y = x W + b with flax ``nn.Dense``'s parameters ("kernel" [d_in, features], "bias"),
+    on an input whose last ``pad_in`` entries are zero padding (d_in = x.shape[-1] - pad_in),
+    the output zero-padded by ``pad_out`` entries."""
+
+    features: int
+    init_std: float
+
+    @nn.compact
+    def __call__(self, x: Array, pad_in: int = 0, pad_out: int = 0) -> Array:
+        W = self.param("kernel", nn.initializers.normal(self.init_std), (x.shape[-1] - pad_in, self.features))
+        b = self.param("bias", nn.initializers.zeros, (self.features,))
+        return x @ _pad_matrix(W, pad_in, pad_out) + jnp.pad(b, (0, pad_out))
+
+
 class _FeatureMLP(nn.Module):
     hidden: Sequence[int]
     feature_dim: int
@@ -87,26 +103,17 @@ class _FeatureMLP(nn.Module):
     @nn.compact
     def __call__(self, o: Array, last_hidden: bool = False) -> Array:
         """phi(o) [feature_dim]; with ``last_hidden`` the last hidden layer's output,
-        zero-padded to a multiple of ``_PAD_TO`` (only once the parameters exist: the final
-        layer is then not applied)."""
+        zero-padded to a multiple of ``_PAD_TO`` (hidden widths are padded inside the
+        computation, see _PAD_TO; call without it first to create every parameter)."""
         h = jnp.asarray(o, jnp.float32)
-        if self.is_initializing():
-            for i, width in enumerate(self.hidden):
-                h = nn.relu(nn.Dense(width, kernel_init=nn.initializers.normal(self.init_std),
-                                     bias_init=nn.initializers.zeros, name=f"hidden_{i}")(h))
-            return nn.Dense(self.feature_dim, kernel_init=nn.initializers.normal(self.init_std),
-                            bias_init=nn.initializers.zeros, name="feat")(h)
-        # The same layers on the stored parameters, hidden widths zero-padded (see _PAD_TO).
-        p = self.variables["params"]
         pad_in = 0
-        for i in range(len(self.hidden)):
-            W, b = p[f"hidden_{i}"]["kernel"], p[f"hidden_{i}"]["bias"]
-            pad_out = _pad_amount(W.shape[1])
-            h = nn.relu(h @ _pad_matrix(W, pad_in, pad_out) + jnp.pad(b, (0, pad_out)))
+        for i, width in enumerate(self.hidden):
+            pad_out = _pad_amount(width)
+            h = nn.relu(_Dense(width, self.init_std, name=f"hidden_{i}")(h, pad_in, pad_out))
             pad_in = pad_out
         if last_hidden:
             return h
-        return h @ _pad_matrix(p["feat"]["kernel"], pad_in, 0) + p["feat"]["bias"]
+        return _Dense(self.feature_dim, self.init_std, name="feat")(h, pad_in)
 
 
 def _quadratic_of_features(module: nn.Module, x: Array) -> Array:
