@@ -235,6 +235,24 @@ def mdp_params(task, m: int, split: str = "unlabeled") -> Dict[str, Any]:
 
 
 # ---------------------------------------------------------------------- output
+def s3g_state_bytes(task, conf, M: int, iterations: int) -> int:
+    """Estimated device bytes of one seed's S3G archives and reward-update intermediates.
+
+    The sample archive holds ``iterations x M x N`` trajectories (obs, x, u: float32 [T, ...]),
+    the proposal archive one linear-Gaussian controller per (labeled MDP) and per (iteration,
+    unlabeled MDP) (gains, offsets, covariances and their factors), and the incremental log q
+    update works in blocks of at most ``ioc.LOG_Q_BLOCK_ELEMENTS`` elements (a few such arrays
+    live at once), so its memory does not grow with the archive.
+    """
+    from s3g_jax.reward import ioc
+
+    Ml = int(next(iter(task.labeled().values())).shape[0])
+    N, T, dX, dU = conf.s3g.num_samples, task.T, task.dX, task.dU
+    samples = (iterations * M * N + Ml * conf.num_demos) * T * (int(task.dO) + dX + dU) * 4
+    proposals = (Ml + iterations * M) * T * (dU * dX + dU + 3 * dU * dU) * 4
+    return int(samples + proposals + 8 * ioc.LOG_Q_BLOCK_ELEMENTS * 4)
+
+
 def _jsonable(o):
     if isinstance(o, dict):
         return {str(k): _jsonable(v) for k, v in o.items()}

@@ -11,11 +11,10 @@ result is written to DIR as soon as it exists, so a run stopped early keeps what
               control steps/s and simulator steps/s;
   iteration   reacher_mass S3G iteration (S3G + IOC configs: 10 samples, 5000 reward steps, 1000
               S-step updates) with 1024 and with 16 unlabeled MDPs (densities interpolated in log
-              space over the unlabeled range). The reward update's archives have capacity
-              iterations x M x N; refresh_log_q evaluates every (proposal slot, archive slot) pair,
-              so at 1024 MDPs the full 15-iteration capacity needs far more memory than one GPU has:
-              the capacity is cut to the most iterations whose estimate fits (recorded as
-              ``capacity_iterations``, with the estimate);
+              space over the unlabeled range), archives at the full 15-iteration capacity (the
+              incremental log q update works in bounded blocks; the capacity is cut only if the
+              estimated archives, ``common.s3g_state_bytes``, exceed half the GPU's memory:
+              recorded as ``capacity_iterations`` with the estimate);
   functions   the parts of ``benchmarks.functions`` (gmm, dynamics, quadratize, distill, linearize,
               cstep, fused parts) at 1024 reacher_mass MDPs x 10 samples (no NumPy baseline);
   stages      the S3G iteration's stages at 1024 MDPs (as ``benchmarks.iteration``), if time is left.
@@ -115,12 +114,6 @@ def device_memory() -> Optional[int]:
         return None
 
 
-def refresh_bytes(P: int, n_traj: int, T: int, dU: int) -> int:
-    """Rough peak memory of ioc.refresh_log_q: a few [P, n_traj, T, dU] float32 arrays (residuals,
-    the triangular solve's carry, its output) under the vmaps over proposals and trajectories."""
-    return int(4 * P * n_traj * T * dU * 4)
-
-
 def guarded(run: Run, name: str, budget: common.Budget, cap_s: float, need_s: float, fn: Callable[[], None]):
     """Run ``fn`` unless the total budget (or the section's cumulative cap) leaves less than ``need_s``."""
     left = min(budget.left(), cap_s - budget.elapsed())
@@ -183,9 +176,7 @@ def build_s3g_at(M: int, p, smoke: bool, backend: str, mem: Optional[int]):
     task = envs.make("reacher_mass")
     conf = _s3g_conf(p, smoke, backend)
     it_full = conf.s3g.iterations
-    Ml = int(task.labeled()["density"].shape[0])
-    N, T, dU = conf.s3g.num_samples, task.T, task.dU
-    est = lambda its: refresh_bytes(Ml + its * M, its * M * N + Ml * conf.num_demos, T, dU)
+    est = lambda its: common.s3g_state_bytes(task, conf, M, its)
     its = it_full
     if mem is not None:
         while its > 1 and est(its) > 0.5 * mem:
@@ -194,8 +185,8 @@ def build_s3g_at(M: int, p, smoke: bool, backend: str, mem: Optional[int]):
     algo_rl = mdgps.MDGPS(task, task.labeled(), conf.part("rl"))
     rl_state = algo_rl.init(jax.random.PRNGKey(0))
     algo, demo_info = build_s3g("reacher_mass", conf, algo_rl, rl_state, params=common.mdp_params(task, M))
-    meta = {"capacity_iterations": its, "config_iterations": it_full, "refresh_bytes_estimate": est(its),
-            "refresh_bytes_estimate_full_capacity": est(it_full), "device_bytes_limit": mem,
+    meta = {"capacity_iterations": its, "config_iterations": it_full, "state_bytes_estimate": est(its),
+            "state_bytes_estimate_full_capacity": est(it_full), "device_bytes_limit": mem,
             "sample_capacity": algo.sample_capacity, "proposal_capacity": algo.proposal_capacity,
             "ioc_iterations": conf.ioc.iterations, "policy_iterations": conf.s3g.policy_iterations, **demo_info}
     return algo, meta
@@ -300,6 +291,11 @@ def table1_section(run: Run, tasks: List[str], seeds: int, out: str, quick: bool
 
 
 # ---------------------------------------------------------------------- report
+def _gib(r: Dict[str, Any]) -> str:
+    b = r.get("state_bytes_estimate_full_capacity")  # absent in runs of earlier versions
+    return f"{b / 2**30:.1f} GiB" if b is not None else ""
+
+
 def markdown(doc: Dict[str, Any], files: Dict[str, List[Dict[str, Any]]]) -> str:
     out = []
     env = files.get("env", [])
@@ -318,10 +314,10 @@ def markdown(doc: Dict[str, Any], files: Dict[str, List[Dict[str, Any]]]) -> str
     if it:
         rows = [[r["M"], r["N"], f"{r['capacity_iterations']} of {r['config_iterations']}", r["sample_capacity"],
                  r["proposal_capacity"], f"{r['compile_s']:.1f} s", common.fmt_s(r["run_s"]),
-                 f"{r['refresh_bytes_estimate_full_capacity'] / 2**30:.1f} GiB"] for r in it]
+                 _gib(r)] for r in it]
         out.append("\nreacher_mass S3G iteration (5000 reward steps, 1000 S-step updates, 10 samples per MDP):\n")
         out.append(common.md_table(["MDPs", "N", "archive capacity (iterations)", "samples", "proposals", "compile",
-                                    "iteration", "refresh_log_q memory at full capacity (est.)"], rows))
+                                    "iteration", "archive memory at full capacity (est.)"], rows))
     fn = files.get("functions", [])
     if fn:
         rows = [[r.get("function"), r.get("M"), f"{r['compile_s']:.1f} s" if r.get("compile_s") is not None else "",

@@ -24,7 +24,7 @@ Two runs in the same process, from the same initial states:
               seed axis of the state over "seed", the condition axes over "mdp";
   one device  ``parallel.seeds_iteration`` (jit of the vmap) on the first device, for the first
               B seeds (``--baseline-seeds``, default all S; on an accelerator B is cut to what the
-              estimated peak memory of the reward update allows, see below).
+              estimated archive memory allows, see below).
 
 Each: ``compile_s`` = ahead-of-time lower + compile; then ``--iterations`` k iterations one after
 the other from the initial state, each timed to ``block_until_ready``; ``run_s`` is the median of
@@ -41,12 +41,11 @@ the outputs). They are float32 programs that sum in different orders, and the ru
 their own samples, so small differences grow.
 
 Archive capacity: S3G's sample archive holds ``iterations x M x N`` trajectories (the config's
-iterations: here ``--capacity-iterations``, default k) and the reward update's ``refresh_log_q``
-evaluates every (proposal slot, archive slot) pair: about 1028 x 10280 pairs at 1024 MDPs per
-capacity iteration (an estimated 17 GiB per seed, ``benchmarks.gpu.refresh_bytes``). On an
-accelerator the capacity is cut to the most iterations whose estimate for the seeds one device of
-the sharded run holds fits in half its memory, and the baseline's seeds to what fits on one
-device; both are recorded.
+iterations: here ``--capacity-iterations``, default k); the reward update's incremental log q
+works in bounded blocks, so memory grows only with the archives themselves (about 0.5 GiB per
+seed at 1024 MDPs and 15 iterations, ``common.s3g_state_bytes``). On an accelerator the capacity
+is cut only if that estimate for the seeds one device of the sharded run holds exceeds half its
+memory, and the baseline's seeds to what fits on one device; both are recorded.
 
 ``peak_bytes_so_far``: each device's peak memory since the process started (GPU only; the
 one-device run's includes the sharded run's on that device).
@@ -144,15 +143,6 @@ def build(args, task, capacity_iterations: int, demos=None):
     algo = s3g_lib.S3G(task, conf.s3g, conf.ioc, demos, params=common.mdp_params(task, args.mdps),
                        cost_module=methods._cost_module(task, conf))
     return algo, conf, demos
-
-
-def refresh_estimate(task, conf, M: int, its: int) -> int:
-    """Estimated peak bytes of one seed's refresh_log_q (benchmarks.gpu.refresh_bytes)."""
-    from benchmarks.gpu import refresh_bytes
-
-    Ml = int(task.labeled()["density"].shape[0])
-    N = conf.s3g.num_samples
-    return refresh_bytes(Ml + its * M, its * M * N + Ml * conf.num_demos, task.T, task.dU)
 
 
 def device_memory(device) -> Optional[int]:
@@ -278,7 +268,7 @@ def main(argv=None):
     k = args.iterations
     mem = device_memory(devices[0]) if jax.default_backend() != "cpu" else None
     conf0 = make_conf(args, 1)
-    est = lambda its: refresh_estimate(task, conf0, M, its)
+    est = lambda its: common.s3g_state_bytes(task, conf0, M, its)
     its = args.capacity_iterations or k
     if mem is not None and args.capacity_iterations is None:
         while its > 1 and est(its) * seeds_per_device > 0.5 * mem:
@@ -293,7 +283,7 @@ def main(argv=None):
         notes.append(f"archive capacity cut to {its} of {k} iterations (memory estimate); later iterations "
                      "overwrite the oldest samples")
     if B < S:
-        notes.append(f"one-device run with {B} of {S} seeds (memory estimate of the reward update)")
+        notes.append(f"one-device run with {B} of {S} seeds (archive memory estimate)")
 
     keys = jax.random.split(jax.random.PRNGKey(0), S)
     t0 = time.perf_counter()
