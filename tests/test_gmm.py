@@ -153,3 +153,25 @@ def test_jit_and_vmap_equal_unbatched_and_no_nan_over_seeds():
         out = single(keys[i], xs[i])
         for a, b in zip(jax.tree.leaves(out), jax.tree.leaves(batched)):
             np.testing.assert_allclose(a, b[i], rtol=2e-4, atol=2e-4)
+
+
+def test_em_step_offset_data_matches_float64():
+    """One EM step against float64 NumPy on data with a large common offset (100) and clusters of
+    spreads 1 to 0.03: the centred covariances keep float32 accuracy relative to each cluster's own
+    scale, where E[x x^T] - mu mu^T would lose it (cancellation of order (100 / 0.03)^2)."""
+    rng = np.random.default_rng(7)
+    d, k, p = 12, 4, 400
+    centres = rng.normal(size=(k, d)) * 2.0 + 100.0
+    spreads = np.array([1.0, 0.3, 0.1, 0.03])
+    labels = rng.integers(0, k, size=p)
+    pts = centres[labels] + rng.normal(size=(p, d)) * spreads[labels][:, None]
+    x = jnp.asarray(pts, jnp.float32)
+    g0 = _init(x, jnp.asarray(labels), k)
+    g1, ll = jax.jit(gmm.em_step)(g0, x)
+    ref, ref_hist = npref.gmm_update(pts, dict(to_np(g0), N=p), 1, early_stop=False)
+    np.testing.assert_allclose(ll, ref_hist[0], rtol=1e-4)
+    np.testing.assert_allclose(g1.mu, ref["mu"], rtol=1e-5)
+    for c in range(k):  # each cluster's covariance relative to its own scale
+        scale = np.max(np.abs(ref["sigma"][c]))
+        np.testing.assert_allclose(g1.sigma[c], ref["sigma"][c], atol=1e-4 * scale)
+    assert np.all(np.linalg.eigvalsh(np.asarray(g1.sigma, np.float64)) > 0)
