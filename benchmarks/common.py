@@ -241,7 +241,7 @@ def s3g_state_bytes(task, conf, M: int, iterations: int) -> int:
     The sample archive holds ``iterations x M x N`` trajectories (obs, x, u: float32 [T, ...]),
     the proposal archive one linear-Gaussian controller per (labeled MDP) and per (iteration,
     unlabeled MDP) (gains, offsets, covariances and their factors), and the incremental log q
-    update works in blocks of at most ``ioc.LOG_Q_BLOCK_ELEMENTS`` elements (a few such arrays
+    update works in blocks of at most ``ioc.log_q_block_elements()`` elements (a few such arrays
     live at once), so its memory does not grow with the archive.
     """
     from s3g_jax.reward import ioc
@@ -250,7 +250,7 @@ def s3g_state_bytes(task, conf, M: int, iterations: int) -> int:
     N, T, dX, dU = conf.s3g.num_samples, task.T, task.dX, task.dU
     samples = (iterations * M * N + Ml * conf.num_demos) * T * (int(task.dO) + dX + dU) * 4
     proposals = (Ml + iterations * M) * T * (dU * dX + dU + 3 * dU * dU) * 4
-    return int(samples + proposals + 8 * ioc.LOG_Q_BLOCK_ELEMENTS * 4)
+    return int(samples + proposals + 8 * ioc.log_q_block_elements() * 4)
 
 
 def _jsonable(o):

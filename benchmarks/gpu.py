@@ -238,7 +238,6 @@ def functions_section(run: Run, p, budget, cap_s):
 
 def stages_section(run: Run, p, budget, cap_s, keep):
     from benchmarks.iteration import mdgps_stages, stage
-    from s3g_jax.reward import ioc
 
     if not keep:
         run.skip("stages", "no S3G iteration state to start from")
@@ -255,9 +254,8 @@ def stages_section(run: Run, p, budget, cap_s, keep):
 
         rec("reward_update", stage(lambda s, k: algo.reward_update(s, k)[0].cost_params, st, jax.random.PRNGKey(9),
                                    repeats=p["repeats"]))
-        rec("refresh_log_q", stage(lambda s: (ioc.refresh_log_q(s.samples, s.proposals, s.proposal_counts).log_q,
-                                              ioc.refresh_log_q(s.demos, s.proposals, s.proposal_counts).log_q),
-                                   st, repeats=p["repeats"]))
+        # (the reward update includes the incremental log q update; the full recomputation,
+        # ioc.refresh_log_q, is not timed: at full capacity it would need about 880 GiB)
         prev = jax.tree.map(lambda a: a * 1.0, st.cost_params)
         for name, t in mdgps_stages(algo.algo, st.policy, st.cost_params, prev, p["repeats"], lambda s: None).items():
             row = {"section": "stages", "task": "reacher_mass", "algo": "s3g", "M": M, "stage": name, **t}

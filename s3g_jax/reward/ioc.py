@@ -127,9 +127,17 @@ def trajectory_log_density(x: Array, u: Array, proposals: LinearGaussianPolicy,
 
 
 # Default memory bound of :func:`mixture_log_sum`: trajectories are evaluated in blocks of
-# at most this many (proposal, trajectory, step, action) elements per intermediate array
-# (2^22 float32 = 16 MiB).
+# at most this many (proposal, trajectory, step, action) elements per intermediate array:
+# 2^22 float32 (16 MiB) on CPU, where the blocks run one after the other anyway, and 2^27
+# (512 MiB) on accelerators, where each sequential block costs a fixed launch latency (at 1024
+# MDPs the 2^22 bound meant about 9000 blocks per reward update on one GPU).
 LOG_Q_BLOCK_ELEMENTS = 1 << 22
+LOG_Q_BLOCK_ELEMENTS_ACCELERATOR = 1 << 27
+
+
+def log_q_block_elements() -> int:
+    """The default block bound of :func:`mixture_log_sum` for the default JAX backend."""
+    return LOG_Q_BLOCK_ELEMENTS if jax.default_backend() == "cpu" else LOG_Q_BLOCK_ELEMENTS_ACCELERATOR
 
 
 @linalg.full_precision
@@ -143,7 +151,7 @@ def mixture_log_sum(x: Array, u: Array, proposals: LinearGaussianPolicy, proposa
     Entries with count 0 contribute nothing (their parameters are never read); with no
     entry used the result is -inf. The trajectories are evaluated in blocks of
     ``block_size`` (``lax.map``), by default the largest block whose intermediates hold at
-    most :data:`LOG_Q_BLOCK_ELEMENTS` elements (at least one trajectory per block), so
+    most :func:`log_q_block_elements` elements (at least one trajectory per block), so
     memory does not grow with the number of trajectories.
 
     Args:
@@ -167,7 +175,7 @@ def mixture_log_sum(x: Array, u: Array, proposals: LinearGaussianPolicy, proposa
 
     if block_size is None:
         P, T, dU = proposals.k.shape
-        block_size = LOG_Q_BLOCK_ELEMENTS // max(1, P * T * dU)
+        block_size = log_q_block_elements() // max(1, P * T * dU)
     block_size = max(1, int(block_size))
     if block_size >= N:
         return jax.vmap(one)((x, u))
