@@ -225,6 +225,23 @@ def differences(a: Dict[str, List[np.ndarray]], b: Dict[str, List[np.ndarray]]) 
     return out
 
 
+def per_mdp_differences(a: List[np.ndarray], b: List[np.ndarray], tol: float) -> Dict[str, float]:
+    """How many (seed, MDP) controllers differ: for leaves [seeds, M, ...], the largest difference
+    of each (seed, MDP) relative to the largest value of that controller, over all leaves."""
+    rel = None
+    for x, y in zip(a, b):
+        if x.ndim < 3:
+            continue
+        d = np.abs(x - y).reshape(x.shape[0], x.shape[1], -1).max(-1)
+        sc = np.abs(y).reshape(y.shape[0], y.shape[1], -1).max(-1)
+        r = d / np.where(sc > 0, sc, 1.0)
+        rel = r if rel is None else np.maximum(rel, r)
+    if rel is None:
+        return {}
+    return {"count": int(rel.size), "over_tol": int(np.sum(rel > tol)), "median_rel": float(np.median(rel)),
+            "p99_rel": float(np.quantile(rel, 0.99))}
+
+
 # ---------------------------------------------------------------------- main
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -332,11 +349,17 @@ def main(argv=None):
         probe = probe_points(final["one_device"][0])
         parts = {n: host_parts(algo, st, m, B, probe) for n, (st, m) in final.items()}
         d = differences(parts["sharded"], parts["one_device"])
+        d["controllers"]["per_mdp"] = per_mdp_differences(parts["sharded"]["controllers"],
+                                                          parts["one_device"]["controllers"], args.tol)
         agreement = {"seeds_compared": B, "after_iterations": k, "tol": args.tol, "agree_on": list(AGREE_ON),
                      "probe_points": int(probe[0].shape[0]), "differences": d,
                      "agree": bool(all(d[n]["max_rel"] <= args.tol for n in AGREE_ON))}
         log("  agreement after %d iterations (%d seeds): " % (k, B) + ", ".join(
             f"{n} max abs {v['max_abs']:.2e} (rel {v['max_rel']:.2e})" for n, v in d.items()))
+        pm = d["controllers"]["per_mdp"]
+        if pm:
+            log(f"  controllers per (seed, MDP): {pm['over_tol']} of {pm['count']} differ by more than {args.tol} "
+                f"relative (median {pm['median_rel']:.1e}, 99th percentile {pm['p99_rel']:.1e})")
     if "sharded" in results and "one_device" in results:
         a, b = results["sharded"], results["one_device"]
         results["speedup_per_seed"] = b["per_seed_s"] / a["per_seed_s"]
@@ -346,7 +369,7 @@ def main(argv=None):
                          "capacity_iterations": its, "sample_capacity": algo.sample_capacity,
                          "proposal_capacity": algo.proposal_capacity, "ioc_iterations": conf.ioc.iterations,
                          "policy_iterations": conf.s3g.policy_iterations, "em_iters": conf.s3g.dyn_em_iters,
-                         "refresh_bytes_estimate_per_seed": est(its), "device_bytes_limit": mem},
+                         "state_bytes_estimate_per_seed": est(its), "device_bytes_limit": mem},
                   units={"compile_s": "ahead-of-time lower + compile of the (sharded) vmapped iteration",
                          "run_s": "median wall time of one iteration of all the run's seeds",
                          "per_seed_s": "run_s / seeds", "speedup_per_seed": "one-device per_seed_s / sharded per_seed_s"},
