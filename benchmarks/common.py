@@ -244,9 +244,10 @@ def s3g_state_bytes(task, conf, M: int, iterations: int) -> int:
     update works in blocks of at most ``ioc.log_q_block_elements()`` elements (a few such arrays
     live at once), so its memory does not grow with the archive.
     """
+    from s3g_jax.envs import num_mdps
     from s3g_jax.reward import ioc
 
-    Ml = int(next(iter(task.labeled().values())).shape[0])
+    Ml = num_mdps(task.labeled())
     N, T, dX, dU = conf.s3g.num_samples, task.T, task.dX, task.dU
     samples = (iterations * M * N + Ml * conf.num_demos) * T * (int(task.dO) + dX + dU) * 4
     proposals = (Ml + iterations * M) * T * (dU * dX + dU + 3 * dU * dU) * 4

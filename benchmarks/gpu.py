@@ -315,7 +315,7 @@ def markdown(doc: Dict[str, Any], files: Dict[str, List[Dict[str, Any]]]) -> str
                  _gib(r)] for r in it]
         out.append("\nreacher_mass S3G iteration (5000 reward steps, 1000 S-step updates, 10 samples per MDP):\n")
         out.append(common.md_table(["MDPs", "N", "archive capacity (iterations)", "samples", "proposals", "compile",
-                                    "iteration", "archive memory at full capacity (est.)"], rows))
+                                    "iteration", "memory at full capacity (est.: archives + log q blocks)"], rows))
     fn = files.get("functions", [])
     if fn:
         rows = [[r.get("function"), r.get("M"), f"{r['compile_s']:.1f} s" if r.get("compile_s") is not None else "",

@@ -42,8 +42,9 @@ their own samples, so small differences grow.
 
 Archive capacity: S3G's sample archive holds ``iterations x M x N`` trajectories (the config's
 iterations: here ``--capacity-iterations``, default k); the reward update's incremental log q
-works in bounded blocks, so memory grows only with the archives themselves (about 0.5 GiB per
-seed at 1024 MDPs and 15 iterations, ``common.s3g_state_bytes``). On an accelerator the capacity
+works in bounded blocks, so memory grows only with the archives themselves (about 1.1 GiB per
+seed at 1024 MDPs and 15 iterations, plus the log q blocks: 0.1 GiB on CPU, 4 GiB on an
+accelerator; ``common.s3g_state_bytes``). On an accelerator the capacity
 is cut only if that estimate for the seeds one device of the sharded run holds exceeds half its
 memory, and the baseline's seeds to what fits on one device; both are recorded.
 

@@ -263,7 +263,7 @@ def cmd_table(args):
 
 
 def cmd_render(args):
-    from s3g_jax import train, video
+    from s3g_jax import envs, train, video
 
     _check_positive("--rollouts", args.rollouts)
     if args.mean and args.noise:
@@ -275,7 +275,7 @@ def cmd_render(args):
             raise UsageError(f"--output {e}") from None
     result = train.load_run(args.dir)
     task = result.task
-    M = int(next(iter(task._split(args.split).values())).shape[0])
+    M = envs.num_mdps(task._split(args.split))
     if not 0 <= args.mdp < M:
         raise UsageError(f"--mdp {args.mdp}: the {args.split} split of {task.name} has {M} MDPs (0..{M - 1})")
     if args.images:
@@ -314,7 +314,7 @@ def cmd_envs(args):
             print(f"  {split:9s} {k}: {np.asarray(v).round(4).tolist()}")
         if args.rollout:
             p = task.labeled()
-            M = next(iter(p.values())).shape[0]
+            M = envs.num_mdps(p)
             pol = LinearGaussianPolicy(jnp.zeros((M, task.T, task.dU, task.dX)), jnp.zeros((M, task.T, task.dU)),
                                        jnp.tile(jnp.eye(task.dU) * 0.1, (M, task.T, 1, 1)))
             tr = jax.jit(lambda p, pol, k: rollout.sample(task, p, pol, k, 2, labeled=True))(

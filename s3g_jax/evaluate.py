@@ -14,7 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from s3g_jax import rollout
-from s3g_jax.envs.base import Task
+from s3g_jax.envs.base import Task, num_mdps
 from s3g_jax.types import LinearGaussianPolicy, NetworkPolicy
 
 
@@ -41,7 +41,7 @@ def success_rate(task: Task, params, policy: Union[LinearGaussianPolicy, Network
     evaluation); 0 runs its mean (then one rollout per MDP says it all: the initial
     states are deterministic).
     """
-    M = int(jax.tree_util.tree_leaves(params)[0].shape[0])
+    M = num_mdps(params)
     if isinstance(policy, LinearGaussianPolicy):
         policy = broadcast_controllers(policy, M)
     traj = rollout.sample(task, params, policy, key, num_rollouts, labeled=False, smooth_noise=smooth_noise,

@@ -33,6 +33,7 @@ import mujoco
 import numpy as np
 
 from s3g_jax import rollout
+from s3g_jax.envs.base import num_mdps
 from s3g_jax.evaluate import broadcast_controllers
 from s3g_jax.types import LinearGaussianPolicy
 
@@ -108,7 +109,7 @@ def ensure_gl() -> None:
 def mdp_params(task, split: str, mdp: int):
     """The parameters of MDP ``mdp`` of ``split`` with a leading axis of 1."""
     params = task._split(split)
-    M = int(jax.tree_util.tree_leaves(params)[0].shape[0])
+    M = num_mdps(params)
     if not 0 <= mdp < M:
         raise ValueError(f"mdp {mdp} out of range: the {split} split of {task.name!r} has {M} MDPs")
     return {k: v[mdp:mdp + 1] for k, v in params.items()}, M

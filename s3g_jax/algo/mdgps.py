@@ -40,7 +40,7 @@ import optax
 from s3g_jax import rollout
 from s3g_jax.control import dynamics as dyn_lib
 from s3g_jax.control import lqg, quadratize, step_size
-from s3g_jax.envs.base import Task
+from s3g_jax.envs.base import Task, num_mdps
 from s3g_jax.linalg import full_precision
 from s3g_jax.policy import distill as distill_lib
 from s3g_jax.policy import linearize as linearize_lib
@@ -186,7 +186,7 @@ class MDGPS:
         self.config = config.validate()
         task.check_params(params)
         self.params = params
-        self.M = int(jax.tree_util.tree_leaves(params)[0].shape[0])
+        self.M = num_mdps(params)
         self.cost = true_cost(task) if cost is None else cost
         self.labeled = labeled
         self.context_fn = context_fn

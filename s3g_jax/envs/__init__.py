@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from typing import Callable, Dict, List
 
-from s3g_jax.envs.base import EnvState, Task
+from s3g_jax.envs.base import EnvState, Task, num_mdps
 
 _REGISTRY: Dict[str, Callable[[], Task]] = {}
 _CACHE: Dict[str, Task] = {}

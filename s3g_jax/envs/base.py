@@ -33,6 +33,11 @@ Array = jax.Array
 Params = Dict[str, Array]
 
 
+def num_mdps(params: Params) -> int:
+    """The number of MDPs in a batch of parameters (the leading axis of its leaves)."""
+    return int(jax.tree_util.tree_leaves(params)[0].shape[0])
+
+
 class EnvState(NamedTuple):
     """State of ONE MDP during a rollout.
 

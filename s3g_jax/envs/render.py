@@ -34,6 +34,8 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
+from s3g_jax.envs.base import num_mdps
+
 Array = jax.Array
 
 # MuJoCo's renderer shows geom groups 0, 1 and 2 by default.
@@ -243,7 +245,7 @@ def render_batch(task, params, chunk: Optional[int] = None, **kwargs) -> Array:
     cached per (task, chunk, kwargs).
     """
     params = {k: jnp.asarray(v) for k, v in params.items()}
-    M = int(jax.tree_util.tree_leaves(params)[0].shape[0])
+    M = num_mdps(params)
     if chunk is not None and chunk >= M:
         chunk = None
     key = tuple(sorted((k, tuple(v) if isinstance(v, (list, tuple)) else v) for k, v in kwargs.items()))
