@@ -265,15 +265,29 @@ def stages_section(run: Run, p, budget, cap_s, keep):
     guarded(run, f"stages M={M}", budget, cap_s, 60.0, one)
 
 
-def table1_section(run: Run, tasks: List[str], seeds: int, out: str, quick: bool = False) -> None:
+def table1_section(run: Run, tasks: List[str], seeds: int, out: str, quick: bool = False, jobs: int = 1) -> None:
     """The paper's Table 1 for ``tasks`` (every method, ``seeds`` seeds, MJX on this device):
     wall time per task; the table, its JSON and Figure 3 go to ``out``/table1. Run directories
-    (checkpoints) stay in a temporary folder."""
+    (checkpoints) stay in a temporary folder. ``jobs`` > 1: all tasks in one run of that many
+    worker processes (``experiments.table1.run_parallel``), timed as a whole."""
     import tempfile
 
     import experiments.table1 as t1
 
     runs = tempfile.mkdtemp(prefix="s3g_table1_")
+    if jobs > 1:
+        t0 = time.perf_counter()
+        try:
+            t1.main(tasks, seeds, os.path.join(out, "table1"), runs_dir=runs, backend="mjx", quick=quick, jobs=jobs)
+        except Exception as e:  # noqa: BLE001
+            run.error("table1", e)
+        with open(os.path.join(out, "table1", "table1.json")) as f:
+            summary = json.load(f)["summary"]
+        row = {"section": "table1", "tasks": tasks, "seeds": seeds, "jobs": jobs,
+               "wall_s": time.perf_counter() - t0, "summary": summary}
+        run.add("table1", row)
+        print(f"  table1 {' '.join(tasks)}  {seeds} seeds, {jobs} jobs  {row['wall_s'] / 60:.1f} min", flush=True)
+        return
     for task in tasks:
         t0 = time.perf_counter()
         try:
@@ -358,6 +372,8 @@ def main(argv=None):
                          f"{' '.join(str(v) for v in SHARES.values())})")
     ap.add_argument("--table1", nargs="+", metavar="TASK", help="also run Table 1 for these tasks (after the sections)")
     ap.add_argument("--table1-seeds", type=int, default=3)
+    ap.add_argument("--table1-jobs", type=int, default=1,
+                    help="worker processes of --table1 (> 1: every task in one parallel run)")
     ap.add_argument("--table1-budget", type=float, default=0.0,
                     help="extra seconds the watchdog allows for --table1")
     ap.add_argument("--report", metavar="DIR", help="only rebuild the README table from DIR's files")
@@ -413,7 +429,7 @@ def main(argv=None):
         from s3g_jax import cache
 
         cache.enable()
-        table1_section(run, args.table1, args.table1_seeds, args.out, quick=args.smoke)
+        table1_section(run, args.table1, args.table1_seeds, args.out, quick=args.smoke, jobs=args.table1_jobs)
     timer.cancel()
     run.doc["machine"] = common.finish_info(run.doc["machine"])
     run.doc["total_s"] = budget.elapsed()

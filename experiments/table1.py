@@ -84,39 +84,139 @@ def quick_config(config):
                                num_demos=3, eval_rollouts=2)
 
 
-def run_task(task_name, seeds, methods, runs_dir, quick=False, progress=True, backend=None):
+def task_config(task_name, quick=False, backend=None):
+    """The experiment config of a task as Table 1 runs it."""
     config = experiments.get(task_name)
     if backend is not None:
         config = dataclasses.replace(config, backend=backend)
-    if quick:
-        config = quick_config(config)
+    return quick_config(config) if quick else config
+
+
+def _train_method(task_name, m, config, seed, base, rl, progress):
+    """Train (or resume) method ``m`` of one seed on top of its RL run ``rl``; its eval dict."""
+    if m != "rl":
+        method, cfg = (VARIANTS[m][0], VARIANTS[m][1](config)) if m in VARIANTS else (m, config)
+        train.train(task_name, method, cfg, seed, os.path.join(base, m), resume=True, progress=progress,
+                    rl_result=rl)
+    with open(os.path.join(base, m, "eval.json")) as f:
+        return json.load(f)
+
+
+def run_task(task_name, seeds, methods, runs_dir, quick=False, progress=True, backend=None):
+    config = task_config(task_name, quick, backend)
     results = {m: [] for m in methods}
     times = {m: 0.0 for m in methods}
     for seed in seeds:
         base = os.path.join(runs_dir, task_name, f"seed{seed}")
         t0 = time.perf_counter()
         rl = train.train(task_name, "rl", config, seed, os.path.join(base, "rl"), resume=True, progress=progress)
-        times.setdefault("rl", 0.0)
         times["rl"] = times.get("rl", 0.0) + time.perf_counter() - t0
         for m in methods:
             t0 = time.perf_counter()
-            if m == "rl":
-                res = rl
-            elif m in VARIANTS:
-                method, change = VARIANTS[m]
-                res = train.train(task_name, method, change(config), seed, os.path.join(base, m), resume=True,
-                                  progress=progress, rl_result=rl)
-            else:
-                res = train.train(task_name, m, config, seed, os.path.join(base, m), resume=True,
-                                  progress=progress, rl_result=rl)
+            results[m].append(_train_method(task_name, m, config, seed, base, rl, progress))
             if m != "rl":
                 times[m] += time.perf_counter() - t0
-            with open(os.path.join(base, m if m != "rl" else "rl", "eval.json")) as f:
-                results[m].append(json.load(f))
     return config, results, times
 
 
-def write_outputs(all_results, out_dir, seeds, wall):
+# ---------------------------------------------------------------------- several processes
+def _job(task_name, seed, m, runs_dir, quick, backend, progress, cache_dir):
+    """One (task, seed, method) of ``run_parallel``, in a worker process: the RL run is trained
+    (method ``rl``) or loaded from its run directory (every other method)."""
+    if cache_dir:
+        from s3g_jax import cache
+
+        cache.enable(cache_dir)
+    t0 = time.perf_counter()
+    config = task_config(task_name, quick, backend)
+    base = os.path.join(runs_dir, task_name, f"seed{seed}")
+    if m == "rl":
+        rl = train.train(task_name, "rl", config, seed, os.path.join(base, "rl"), resume=True, progress=progress)
+    else:
+        rl = train.load_run(os.path.join(base, "rl"))
+    ev = _train_method(task_name, m, config, seed, base, rl, progress)
+    return ev, time.perf_counter() - t0
+
+
+# Methods that build on an RL run, started longest first (S3G's reward update is the most work).
+_ORDER = ("s3g", "s3g_uniform", "oracle", "regression")
+
+
+def run_parallel(tasks, seeds, methods, runs_dir, jobs, quick=False, progress=True, backend=None, executor=None,
+                 on_update=None):
+    """Every (task, seed, method) of the table as a job in a pool of ``jobs`` worker processes.
+
+    The RL runs start first; each (task, seed)'s other methods are queued as soon as its RL
+    run is done (they load it from its run directory). Each job is exactly the sequential
+    run's training of that method and seed, so the results are the same (up to the float32
+    reductions of a different machine load: none on one CPU). The workers share the
+    persistent compilation cache; on a GPU they allocate memory as they need it
+    (``XLA_PYTHON_CLIENT_PREALLOCATE=false``) instead of 75 % of the card each.
+
+    ``executor``: a ``concurrent.futures`` executor to use instead of the process pool.
+    ``on_update(results)``: called with the results so far after every finished job.
+    Returns ``{task: (config, {method: [eval per seed]}, {method: seconds summed over jobs})}``;
+    raises ``RuntimeError`` naming the failed jobs after the others have finished.
+    """
+    import concurrent.futures as cf
+    import multiprocessing
+
+    os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
+    cache_dir = jax.config.jax_compilation_cache_dir
+    own = executor is None
+    if own:
+        executor = cf.ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context("spawn"))
+    evals, times, failed, pending = {}, {t: {m: 0.0 for m in methods} for t in tasks}, [], {}
+
+    def collected():
+        out = {}
+        for t in tasks:
+            results = {m: [evals[t, s, m] for s in seeds if (t, s, m) in evals] for m in methods}
+            if any(results.values()):
+                out[t] = (task_config(t, quick, backend), results, times[t])
+        return out
+
+    def submit(t, s, m):
+        fut = executor.submit(_job, t, s, m, runs_dir, quick, backend, progress, cache_dir)
+        pending[fut] = (t, s, m)
+
+    try:
+        for t in tasks:
+            for s in seeds:
+                submit(t, s, "rl")
+        while pending:
+            done, _ = cf.wait(pending, return_when=cf.FIRST_COMPLETED)
+            for fut in done:
+                t, s, m = pending.pop(fut)
+                try:
+                    evals[t, s, m], seconds = fut.result()
+                except Exception as e:  # noqa: BLE001 - reported with the job's name below
+                    failed.append(f"{t} seed {s} {m}: {type(e).__name__}: {e}")
+                    continue
+                times[t][m] = times[t].get(m, 0.0) + seconds
+                if m == "rl":
+                    for m2 in sorted((x for x in methods if x != "rl"),
+                                     key=lambda x: _ORDER.index(x) if x in _ORDER else len(_ORDER)):
+                        submit(t, s, m2)
+                if on_update is not None:
+                    on_update(collected())
+    finally:
+        if own:
+            executor.shutdown(cancel_futures=True)
+    if failed:
+        raise JobsFailed(collected(), failed)
+    return collected()
+
+
+class JobsFailed(RuntimeError):
+    """Some jobs of a parallel Table 1 run failed; ``results`` holds what the others produced."""
+
+    def __init__(self, results, failed):
+        super().__init__(f"{len(failed)} Table 1 job(s) failed:\n  " + "\n  ".join(failed))
+        self.results, self.failed = results, failed
+
+
+def write_outputs(all_results, out_dir, seeds, wall, jobs=1, echo=True):
     os.makedirs(out_dir, exist_ok=True)
     cols = _columns({m for _, results, _ in all_results.values() for m in results if results[m]})
     rows = _header(cols)
@@ -140,16 +240,18 @@ def write_outputs(all_results, out_dir, seeds, wall):
         "",
         *rows,
         "",
-        (f"Wall time of the whole run: {wall / 60:.1f} min on {_machine()}." if wall is not None
+        (f"Wall time of the whole run: {wall / 60:.1f} min on {_machine()}"
+         + (f", {jobs} jobs at a time." if jobs > 1 else ".") if wall is not None
          else "Collected from finished run directories (`--collect`)."),
     ]
     with open(os.path.join(out_dir, "table1.md"), "w") as f:
         f.write("\n".join(text) + "\n")
     with open(os.path.join(out_dir, "table1.json"), "w") as f:
-        json.dump({"seeds": list(seeds), "summary": summary, "wall_seconds": wall,
+        json.dump({"seeds": list(seeds), "summary": summary, "wall_seconds": wall, "jobs": jobs,
                    "machine": _machine() if wall is not None else None}, f,
                   indent=1)
-    print("\n".join(text))
+    if echo:
+        print("\n".join(text))
 
 
 def _machine() -> str:
@@ -197,12 +299,28 @@ def plot_figure3(task_name, config, results, path):
     plt.close(fig)
 
 
-def main(tasks=None, seeds=3, out_dir="docs/results", methods=None, quick=False, runs_dir=None, backend=None):
+def main(tasks=None, seeds=3, out_dir="docs/results", methods=None, quick=False, runs_dir=None, backend=None,
+         jobs=1):
+    """Run the table. ``jobs`` > 1: that many worker processes (``run_parallel``; for a machine
+    with cores and device memory to spare, e.g. a GPU host); 1: the tasks one after the other."""
     tasks = tasks or list(experiments.TASKS)
     methods = tuple(methods or METHODS)
+    if "rl" not in methods:
+        methods = ("rl",) + methods
     seeds = list(range(seeds)) if isinstance(seeds, int) else list(seeds)
+    if jobs < 1:
+        raise ValueError(f"jobs must be >= 1 (got {jobs})")
     runs_dir = runs_dir or os.path.join("runs", "table1_quick" if quick else "table1")
     t0 = time.perf_counter()
+    if jobs > 1:  # the outputs are rewritten after every finished job
+        write = lambda r: write_outputs(r, out_dir, seeds, time.perf_counter() - t0, jobs, echo=False)
+        try:
+            all_results = run_parallel(tasks, seeds, methods, runs_dir, jobs, quick, backend=backend, on_update=write)
+        except JobsFailed as e:
+            write_outputs(e.results, out_dir, seeds, time.perf_counter() - t0, jobs)
+            raise
+        write_outputs(all_results, out_dir, seeds, time.perf_counter() - t0, jobs)
+        return
     all_results = {}
     for t in tasks:  # the outputs are rewritten after every task, so a partial run leaves a partial table
         all_results[t] = run_task(t, seeds, methods, runs_dir, quick, backend=backend)
@@ -272,6 +390,8 @@ if __name__ == "__main__":
     p.add_argument("--runs", default=None, help="run directories (default runs/table1)")
     p.add_argument("--quick", action="store_true")
     p.add_argument("--backend", choices=("mjx", "native"), help="physics backend of every run")
+    p.add_argument("--jobs", type=int, default=1,
+                   help="worker processes training (task, seed, method) jobs at once (default 1: one after the other)")
     p.add_argument("--merge", nargs="*", help="join these table1.json files into --out instead of running")
     p.add_argument("--collect", metavar="RUNS", help="build the table from the finished runs in RUNS, no training")
     a = p.parse_args()
@@ -284,4 +404,7 @@ if __name__ == "__main__":
     from s3g_jax import cache
 
     cache.enable()
-    main(a.tasks, a.seeds, a.out, a.methods, a.quick, a.runs, a.backend)
+    # Through the imported module, so that worker processes find its functions by their module name.
+    from experiments import table1 as _module
+
+    _module.main(a.tasks, a.seeds, a.out, a.methods, a.quick, a.runs, a.backend, a.jobs)

@@ -259,7 +259,9 @@ def cmd_table(args):
     except ImportError as e:
         raise UsageError(f"the Table 1 driver (experiments/table1.py) is not available: {e}") from None
     _check_positive("--seeds", args.seeds)
-    table1.main(tasks=args.tasks, seeds=args.seeds, out_dir=args.out, methods=args.methods, quick=args.quick)
+    _check_positive("--jobs", args.jobs)
+    table1.main(tasks=args.tasks, seeds=args.seeds, out_dir=args.out, methods=args.methods, quick=args.quick,
+                jobs=args.jobs)
 
 
 def cmd_render(args):
@@ -448,6 +450,9 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--seeds", type=int, default=3, help="training seeds (default 3)")
     sp.add_argument("--out", default="docs/results", help="where table1.md and the figures go")
     sp.add_argument("--quick", action="store_true", help="tiny budgets (a smoke test, not the paper's numbers)")
+    sp.add_argument("--jobs", type=int, default=1,
+                    help="worker processes training (task, seed, method) jobs at once (default 1; more where "
+                         "cores and device memory are to spare, e.g. a GPU host)")
     sp.set_defaults(func=cmd_table)
 
     sp = sub.add_parser("render", parents=[imports], help="a GIF/MP4 of a trained policy's rollouts",
