@@ -16,7 +16,8 @@ derived from them (``body_subtreemass``, ``dof_invweight0``, ...), which
 
 State convention: a call takes (qpos, qvel) and returns (qpos, qvel, sensordata)
 with the sensors evaluated at the returned state (``mjSTAGE_VEL``: position and
-velocity sensors; acceleration sensors are not current). Controls are held for
+velocity sensors; acceleration sensors are not current; a model without sensors skips
+that second evaluation, which costs about one substep). Controls are held for
 ``task.substeps`` simulator steps and clamped to ``ctrlrange`` by MuJoCo. Values
 cross the boundary as float32; the simulation itself runs in float64.
 """
@@ -128,7 +129,8 @@ def _host(task, nthread: int, lead_ndim: int, mode: str, fields, qpos, qvel, u):
         sim.warmstart[:] = 0.0  # a pure function of the inputs, whatever ran before
         if mode == "step":
             sim.ctrl[:] = _flatten(nl, u)
-            sim.batch.step(nstep=task.substeps, stage=mujoco.mjtStage.mjSTAGE_VEL)
+            stage = mujoco.mjtStage.mjSTAGE_VEL if task.mj_model.nsensordata else mujoco.mjtStage.mjSTAGE_NONE
+            sim.batch.step(nstep=task.substeps, stage=stage)
         else:
             sim.ctrl[:] = 0.0
             sim.batch.forward(stage=mujoco.mjtStage.mjSTAGE_VEL)

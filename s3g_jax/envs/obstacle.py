@@ -70,17 +70,20 @@ def obstacle_xml(tuned: bool = True) -> str:
     <motor joint="ball_x"/>
     <motor joint="ball_y"/>
   </actuator>
-  <sensor>
-    <framepos objtype="site" objname="particle"/>
-    <framelinvel objtype="site" objname="particle"/>
-  </sensor>
 </mujoco>
 """
 
 
 def obstacle_features(qpos, qvel, sensordata):
-    """x [10] = position [2], velocity [2], site position [3], site velocity [3]."""
-    return jnp.concatenate([qpos, qvel, sensordata[0:6]])
+    """x [10] = position [2], velocity [2], site position [3], site velocity [3].
+
+    The particle's site sits at its body's origin and the body moves on two world-aligned
+    slide joints from the origin, so the site's position is (qpos, 0) and its velocity
+    (qvel, 0) exactly: computed here, not by sensors (a model without sensors saves the
+    native backend a second evaluation per control step)."""
+    del sensordata
+    z = jnp.zeros((1,), qpos.dtype)
+    return jnp.concatenate([qpos, qvel, qpos, z, qvel, z])
 
 
 def obstacle_cost(x, u, t):
