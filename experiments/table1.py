@@ -143,7 +143,7 @@ _ORDER = ("s3g", "s3g_uniform", "oracle", "regression")
 
 
 def run_parallel(tasks, seeds, methods, runs_dir, jobs, quick=False, progress=True, backend=None, executor=None,
-                 on_update=None):
+                 on_update=None, timeline=None):
     """Every (task, seed, method) of the table as a job in a pool of ``jobs`` worker processes.
 
     The RL runs start first; each (task, seed)'s other methods are queued as soon as its RL
@@ -155,6 +155,8 @@ def run_parallel(tasks, seeds, methods, runs_dir, jobs, quick=False, progress=Tr
 
     ``executor``: a ``concurrent.futures`` executor to use instead of the process pool.
     ``on_update(results)``: called with the results so far after every finished job.
+    ``timeline``: a list to which every finished job appends {task, seed, method, queued_s,
+    done_s (seconds since the start), job_s (its own wall time)}.
     Returns ``{task: (config, {method: [eval per seed]}, {method: seconds summed over jobs})}``;
     raises ``RuntimeError`` naming the failed jobs after the others have finished.
     """
@@ -167,6 +169,8 @@ def run_parallel(tasks, seeds, methods, runs_dir, jobs, quick=False, progress=Tr
     if own:
         executor = cf.ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context("spawn"))
     evals, times, failed, pending = {}, {t: {m: 0.0 for m in methods} for t in tasks}, [], {}
+    t_start, started = time.perf_counter(), {}
+    timeline = [] if timeline is None else timeline
 
     def collected():
         out = {}
@@ -179,6 +183,7 @@ def run_parallel(tasks, seeds, methods, runs_dir, jobs, quick=False, progress=Tr
     def submit(t, s, m):
         fut = executor.submit(_job, t, s, m, runs_dir, quick, backend, progress, cache_dir)
         pending[fut] = (t, s, m)
+        started[t, s, m] = time.perf_counter() - t_start
 
     try:
         for t in tasks:
@@ -194,6 +199,8 @@ def run_parallel(tasks, seeds, methods, runs_dir, jobs, quick=False, progress=Tr
                     failed.append(f"{t} seed {s} {m}: {type(e).__name__}: {e}")
                     continue
                 times[t][m] = times[t].get(m, 0.0) + seconds
+                timeline.append({"task": t, "seed": s, "method": m, "queued_s": started[t, s, m],
+                                 "done_s": time.perf_counter() - t_start, "job_s": seconds})
                 if m == "rl":
                     for m2 in sorted((x for x in methods if x != "rl"),
                                      key=lambda x: _ORDER.index(x) if x in _ORDER else len(_ORDER)):
@@ -216,7 +223,7 @@ class JobsFailed(RuntimeError):
         self.results, self.failed = results, failed
 
 
-def write_outputs(all_results, out_dir, seeds, wall, jobs=1, echo=True):
+def write_outputs(all_results, out_dir, seeds, wall, jobs=1, echo=True, timeline=None, partial=False):
     os.makedirs(out_dir, exist_ok=True)
     cols = _columns({m for _, results, _ in all_results.values() for m in results if results[m]})
     rows = _header(cols)
@@ -240,16 +247,19 @@ def write_outputs(all_results, out_dir, seeds, wall, jobs=1, echo=True):
         "",
         *rows,
         "",
-        (f"Wall time of the whole run: {wall / 60:.1f} min on {_machine()}"
+        (f"{'Partial (the run goes on): wall time so far' if partial else 'Wall time of the whole run'}: "
+         f"{wall / 60:.1f} min on {_machine()}"
          + (f", {jobs} jobs at a time." if jobs > 1 else ".") if wall is not None
          else "Collected from finished run directories (`--collect`)."),
     ]
     with open(os.path.join(out_dir, "table1.md"), "w") as f:
         f.write("\n".join(text) + "\n")
     with open(os.path.join(out_dir, "table1.json"), "w") as f:
-        json.dump({"seeds": list(seeds), "summary": summary, "wall_seconds": wall, "jobs": jobs,
-                   "machine": _machine() if wall is not None else None}, f,
-                  indent=1)
+        doc = {"seeds": list(seeds), "summary": summary, "wall_seconds": wall, "jobs": jobs, "partial": partial,
+               "machine": _machine() if wall is not None else None}
+        if timeline is not None:
+            doc["jobs_timeline"] = list(timeline)
+        json.dump(doc, f, indent=1)
     if echo:
         print("\n".join(text))
 
@@ -313,13 +323,17 @@ def main(tasks=None, seeds=3, out_dir="docs/results", methods=None, quick=False,
     runs_dir = runs_dir or os.path.join("runs", "table1_quick" if quick else "table1")
     t0 = time.perf_counter()
     if jobs > 1:  # the outputs are rewritten after every finished job
-        write = lambda r: write_outputs(r, out_dir, seeds, time.perf_counter() - t0, jobs, echo=False)
+        timeline = []
+        def write(r, final=False):
+            write_outputs(r, out_dir, seeds, time.perf_counter() - t0, jobs, final, timeline, partial=not final)
+
         try:
-            all_results = run_parallel(tasks, seeds, methods, runs_dir, jobs, quick, backend=backend, on_update=write)
+            all_results = run_parallel(tasks, seeds, methods, runs_dir, jobs, quick, backend=backend, on_update=write,
+                                       timeline=timeline)
         except JobsFailed as e:
-            write_outputs(e.results, out_dir, seeds, time.perf_counter() - t0, jobs)
+            write(e.results, True)
             raise
-        write_outputs(all_results, out_dir, seeds, time.perf_counter() - t0, jobs)
+        write(all_results, True)
         return
     all_results = {}
     for t in tasks:  # the outputs are rewritten after every task, so a partial run leaves a partial table

@@ -93,6 +93,9 @@ class MDGPSConfig:
     sample_on_policy: bool = True
     linearization: str = "jacobian"
     freeze_conv: bool = False  # image policy: S-steps train the fully connected layers only
+    # image policy: fully connected steps (conv trunk frozen, features computed once) before the
+    # policy_iterations end-to-end steps of every S-step (the original: 5000; 0: none)
+    policy_fc_iterations: int = 0
     refit_obs_norm: bool = True  # fit the observation normaliser on the first samples
     # sampling
     smooth_noise: bool = True
@@ -115,6 +118,7 @@ class MDGPSConfig:
         need(self.init_var > 0, "init_var", "must be > 0")
         need(self.dyn_max_samples >= self.num_samples, "dyn_max_samples", "must be >= num_samples")
         need(self.policy_iterations >= 0, "policy_iterations", "must be >= 0")
+        need(self.policy_fc_iterations >= 0, "policy_fc_iterations", "must be >= 0")
         need(self.policy_batch_size >= 1, "policy_batch_size", "must be >= 1")
         need(self.linearization in ("jacobian", "regression"), "linearization",
              "must be 'jacobian' or 'regression'")
@@ -349,7 +353,9 @@ class MDGPS:
 
         Vision: the M N T rows share the M conditions' t = 0 images, so each Adam step runs
         the conv trunk on those M images only (``distill.distill_shared_images``; with
-        ``freeze_conv``, once before the steps) and the head on the minibatch's rows.
+        ``freeze_conv``, once before the steps) and the head on the minibatch's rows. With
+        ``policy_fc_iterations`` (and a trainable trunk) those many head-only steps on the
+        trunk's current features come first, as the original's FC-only steps.
         """
         c = self.config
         mean, prec = jax.vmap(distill_lib.lg_targets)(traj_lg, traj.x)  # [M, N, T, dU], [..., dU, dU]
@@ -362,9 +368,16 @@ class MDGPS:
         else:
             M, N, T = traj.x.shape[:3]
             image_index = jnp.repeat(jnp.arange(M, dtype=jnp.int32), N * T)  # rows are condition-major
+            args = (self.features_fn, self.head_fn, self._condition_obs(traj), image_index,
+                    rows(traj.obs["state"]), rows(mean), rows(prec))
+            if c.policy_fc_iterations > 0 and not c.freeze_conv:
+                key, k_fc = jax.random.split(key)
+                head_only = networks.trainable_mask(policy, frozen=("trunk",))
+                policy, opt_state, _ = distill_lib.distill_shared_images(
+                    policy, opt_state, self.optimizer, *args, k_fc, c.policy_fc_iterations, c.policy_batch_size,
+                    c.policy_weight_decay, head_only, freeze_features=True)
             policy, opt_state, m = distill_lib.distill_shared_images(
-                policy, opt_state, self.optimizer, self.features_fn, self.head_fn, self._condition_obs(traj),
-                image_index, rows(traj.obs["state"]), rows(mean), rows(prec), key, c.policy_iterations,
+                policy, opt_state, self.optimizer, *args, key, c.policy_iterations,
                 c.policy_batch_size, c.policy_weight_decay, trainable, freeze_features=c.freeze_conv)
         var = distill_lib.policy_variance(rows(prec))
         return policy, opt_state, var, m["data_loss"][-1] if c.policy_iterations > 0 else jnp.zeros(())
