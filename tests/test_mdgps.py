@@ -17,6 +17,7 @@ import pytest
 import experiments
 import s3g_jax.envs as envs
 from s3g_jax.algo import mdgps
+from s3g_jax.policy import networks
 from s3g_jax.control import lqg
 
 # The real RL config of reacher_mass with a short S-step (same values in test_s3g, test_methods).
@@ -216,7 +217,7 @@ def test_vision_iteration_runs_and_shares_the_conv():
     task = envs.make("reacher_vision")
     params = jax.tree.map(lambda a: a[:2], task.labeled())
     cfg = dataclasses.replace(experiments.get("reacher_vision").rl, num_samples=2, dyn_max_samples=4,
-                              policy_iterations=3, backend="native")
+                              policy_iterations=3, policy_fc_iterations=2, backend="native")
     algo = mdgps.MDGPS(task, params, cfg)
     state = algo.init(jax.random.PRNGKey(0))
     for _ in range(2):  # iteration 1 samples with the conv policy
@@ -252,10 +253,16 @@ def test_vision_iteration_runs_and_shares_the_conv():
     np.testing.assert_allclose(means, ref_means, rtol=1e-5, atol=1e-6 * float(jnp.abs(ref_means).max()))
 
     def per_row_s_step(policy, opt_state, traj_lg, traj, key):
+        # the head-only steps (trunk frozen), then the end-to-end steps, on per-row observations
         mean, prec = jax.vmap(distill_lib.lg_targets)(traj_lg, traj.x)
         rows = lambda a: a.reshape((-1,) + a.shape[3:])
-        out = distill_lib.distill(policy, opt_state, algo.optimizer, algo.apply_fn,
-                                  jax.tree.map(rows, algo._rows_obs(traj)), rows(mean), rows(prec), key,
+        args = (algo.apply_fn, jax.tree.map(rows, algo._rows_obs(traj)), rows(mean), rows(prec))
+        key, k_fc = jax.random.split(key)
+        head_only = networks.trainable_mask(policy, frozen=("trunk",))
+        policy, opt_state, _ = distill_lib.distill(policy, opt_state, algo.optimizer, *args, k_fc,
+                                                   cfg.policy_fc_iterations, cfg.policy_batch_size,
+                                                   cfg.policy_weight_decay, head_only)
+        out = distill_lib.distill(policy, opt_state, algo.optimizer, *args, key,
                                   cfg.policy_iterations, cfg.policy_batch_size, cfg.policy_weight_decay)
         return out[0]
 
@@ -264,3 +271,14 @@ def test_vision_iteration_runs_and_shares_the_conv():
     want = jax.jit(per_row_s_step)(state.policy, state.opt_state, state.traj, traj, key)
     for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(want)):
         np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6)
+    # the head-only steps leave the trunk as it was
+    fc_only = mdgps.MDGPS(task, params, dataclasses.replace(cfg, policy_iterations=0))
+    after = jax.jit(fc_only.s_step)(state.policy, state.opt_state, state.traj, traj, key)[0]
+    head = networks.trainable_mask(state.policy, frozen=("trunk",))
+    changed = []
+    for a, b, in_head in zip(jax.tree.leaves(after), jax.tree.leaves(state.policy), jax.tree.leaves(head)):
+        if in_head:
+            changed.append(not np.array_equal(a, b))
+        else:
+            np.testing.assert_array_equal(a, b)
+    assert any(changed)
