@@ -99,7 +99,7 @@ def _train_method(task_name, m, config, seed, base, rl, progress):
         train.train(task_name, method, cfg, seed, os.path.join(base, m), resume=True, progress=progress,
                     rl_result=rl)
     with open(os.path.join(base, m, "eval.json")) as f:
-        return json.load(f)
+        return {**json.load(f), "seed": seed}
 
 
 def run_task(task_name, seeds, methods, runs_dir, quick=False, progress=True, backend=None):
@@ -358,7 +358,7 @@ def collect(runs_dir, out_dir, tasks=None):
                 f = os.path.join(tdir, sd, m, "eval.json")
                 if os.path.exists(f):
                     with open(f) as fh:
-                        results.setdefault(m, []).append(json.load(fh))
+                        results.setdefault(m, []).append({**json.load(fh), "seed": int(sd[4:])})
                     seeds_seen.add(int(sd[4:]))
         if results:
             all_results[task_name] = (experiments.get(task_name), results, {})

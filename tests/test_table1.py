@@ -35,6 +35,7 @@ def test_parallel_jobs_match_the_sequential_run_and_name_failed_jobs(tmp_path):
         s = json.load(f)
     with open(os.path.join(par, "out", "table1.json")) as f:
         p = json.load(f)
+    assert p["summary"]["reacher_mass"]["s3g"]["seeds"] == [0]
     assert p["summary"] == s["summary"] and p["jobs"] == 2 and s["jobs"] == 1 and not p["partial"]
     done = {(j["task"], j["method"]) for j in p["jobs_timeline"]}
     assert done == {("reacher_mass", "rl"), ("reacher_mass", "s3g")}  # the failed job is not in it
