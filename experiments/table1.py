@@ -92,6 +92,15 @@ def task_config(task_name, quick=False, backend=None):
     return quick_config(config) if quick else config
 
 
+def _seed_dir(runs_dir, task_name, seed):
+    return os.path.join(runs_dir, task_name, f"seed{seed}")
+
+
+def _train_rl(task_name, config, seed, base, progress):
+    """Train (or resume) the RL run of one seed in ``base``/rl."""
+    return train.train(task_name, "rl", config, seed, os.path.join(base, "rl"), resume=True, progress=progress)
+
+
 def _train_method(task_name, m, config, seed, base, rl, progress):
     """Train (or resume) method ``m`` of one seed on top of its RL run ``rl``; its eval dict."""
     if m != "rl":
@@ -107,9 +116,9 @@ def run_task(task_name, seeds, methods, runs_dir, quick=False, progress=True, ba
     results = {m: [] for m in methods}
     times = {m: 0.0 for m in methods}
     for seed in seeds:
-        base = os.path.join(runs_dir, task_name, f"seed{seed}")
+        base = _seed_dir(runs_dir, task_name, seed)
         t0 = time.perf_counter()
-        rl = train.train(task_name, "rl", config, seed, os.path.join(base, "rl"), resume=True, progress=progress)
+        rl = _train_rl(task_name, config, seed, base, progress)
         times["rl"] = times.get("rl", 0.0) + time.perf_counter() - t0
         for m in methods:
             t0 = time.perf_counter()
@@ -129,9 +138,9 @@ def _job(task_name, seed, m, runs_dir, quick, backend, progress, cache_dir):
         cache.enable(cache_dir)
     t0 = time.perf_counter()
     config = task_config(task_name, quick, backend)
-    base = os.path.join(runs_dir, task_name, f"seed{seed}")
+    base = _seed_dir(runs_dir, task_name, seed)
     if m == "rl":
-        rl = train.train(task_name, "rl", config, seed, os.path.join(base, "rl"), resume=True, progress=progress)
+        rl = _train_rl(task_name, config, seed, base, progress)
     else:
         rl = train.load_run(os.path.join(base, "rl"))
     ev = _train_method(task_name, m, config, seed, base, rl, progress)
