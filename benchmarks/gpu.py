@@ -265,11 +265,14 @@ def stages_section(run: Run, p, budget, cap_s, keep):
     guarded(run, f"stages M={M}", budget, cap_s, 60.0, one)
 
 
-def table1_section(run: Run, tasks: List[str], seeds: int, out: str, quick: bool = False, jobs: int = 1) -> None:
-    """The paper's Table 1 for ``tasks`` (every method, ``seeds`` seeds, MJX on this device):
-    wall time per task; the table, its JSON and Figure 3 go to ``out``/table1. Run directories
-    (checkpoints) stay in a temporary folder. ``jobs`` > 1: all tasks in one run of that many
-    worker processes (``experiments.table1.run_parallel``), timed as a whole."""
+def table1_section(run: Run, tasks: List[str], seeds: int, out: str, quick: bool = False, jobs: int = 1,
+                   backend: str = "mjx", batch_seeds: bool = False) -> None:
+    """The paper's Table 1 for ``tasks`` (every method, ``seeds`` seeds, ``backend`` physics,
+    the rest of every iteration on this device): wall time per task; the table, its JSON and
+    Figure 3 go to ``out``/table1. Run directories (checkpoints) stay in a temporary folder.
+    ``jobs`` > 1: all tasks in one run of that many worker processes
+    (``experiments.table1.run_parallel``), timed as a whole. ``batch_seeds``: each method's
+    seeds in one compiled program."""
     import tempfile
 
     import experiments.table1 as t1
@@ -278,12 +281,14 @@ def table1_section(run: Run, tasks: List[str], seeds: int, out: str, quick: bool
     if jobs > 1:
         t0 = time.perf_counter()
         try:
-            t1.main(tasks, seeds, os.path.join(out, "table1"), runs_dir=runs, backend="mjx", quick=quick, jobs=jobs)
+            t1.main(tasks, seeds, os.path.join(out, "table1"), runs_dir=runs, backend=backend, quick=quick, jobs=jobs,
+                    batch_seeds=batch_seeds)
         except Exception as e:  # noqa: BLE001
             run.error("table1", e)
         with open(os.path.join(out, "table1", "table1.json")) as f:
             summary = json.load(f)["summary"]
-        row = {"section": "table1", "tasks": tasks, "seeds": seeds, "jobs": jobs,
+        row = {"section": "table1", "tasks": tasks, "seeds": seeds, "jobs": jobs, "backend": backend,
+               "batch_seeds": batch_seeds,
                "wall_s": time.perf_counter() - t0, "summary": summary}
         run.add("table1", row)
         print(f"  table1 {' '.join(tasks)}  {seeds} seeds, {jobs} jobs  {row['wall_s'] / 60:.1f} min", flush=True)
@@ -291,11 +296,13 @@ def table1_section(run: Run, tasks: List[str], seeds: int, out: str, quick: bool
     for task in tasks:
         t0 = time.perf_counter()
         try:
-            t1.main([task], seeds, os.path.join(out, "table1", task), runs_dir=runs, backend="mjx", quick=quick)
+            t1.main([task], seeds, os.path.join(out, "table1", task), runs_dir=runs, backend=backend, quick=quick,
+                    batch_seeds=batch_seeds)
         except Exception as e:  # noqa: BLE001
             run.error(f"table1 {task}", e)
             continue
-        row = {"section": "table1", "task": task, "seeds": seeds, "wall_s": time.perf_counter() - t0}
+        row = {"section": "table1", "task": task, "seeds": seeds, "backend": backend, "batch_seeds": batch_seeds,
+               "wall_s": time.perf_counter() - t0}
         with open(os.path.join(out, "table1", task, "table1.json")) as f:
             row["summary"] = json.load(f)["summary"].get(task)
         run.add("table1", row)
@@ -374,6 +381,10 @@ def main(argv=None):
     ap.add_argument("--table1-seeds", type=int, default=3)
     ap.add_argument("--table1-jobs", type=int, default=1,
                     help="worker processes of --table1 (> 1: every task in one parallel run)")
+    ap.add_argument("--table1-backend", choices=("mjx", "native"), default="mjx",
+                    help="physics of --table1 (native: MuJoCo on the host's cores, the rest on the device)")
+    ap.add_argument("--table1-batch-seeds", action="store_true",
+                    help="--table1 with each method's seeds in one compiled program")
     ap.add_argument("--table1-budget", type=float, default=0.0,
                     help="extra seconds the watchdog allows for --table1")
     ap.add_argument("--report", metavar="DIR", help="only rebuild the README table from DIR's files")
@@ -429,7 +440,8 @@ def main(argv=None):
         from s3g_jax import cache
 
         cache.enable()
-        table1_section(run, args.table1, args.table1_seeds, args.out, quick=args.smoke, jobs=args.table1_jobs)
+        table1_section(run, args.table1, args.table1_seeds, args.out, quick=args.smoke, jobs=args.table1_jobs,
+                       backend=args.table1_backend, batch_seeds=args.table1_batch_seeds)
     timer.cancel()
     run.doc["machine"] = common.finish_info(run.doc["machine"])
     run.doc["total_s"] = budget.elapsed()

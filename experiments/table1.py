@@ -96,55 +96,73 @@ def _seed_dir(runs_dir, task_name, seed):
     return os.path.join(runs_dir, task_name, f"seed{seed}")
 
 
-def _train_rl(task_name, config, seed, base, progress):
-    """Train (or resume) the RL run of one seed in ``base``/rl."""
-    return train.train(task_name, "rl", config, seed, os.path.join(base, "rl"), resume=True, progress=progress)
+def _train_rl(task_name, config, seeds, bases, progress):
+    """Train (or resume) the RL runs of ``seeds`` in ``bases[i]``/rl: one seed alone, several
+    batched in one compiled program (``train.train_seeds``)."""
+    dirs = [os.path.join(b, "rl") for b in bases]
+    if len(seeds) == 1:
+        return [train.train(task_name, "rl", config, seeds[0], dirs[0], resume=True, progress=progress)]
+    return train.train_seeds(task_name, "rl", config, seeds, dirs, resume=True, progress=progress)
 
 
-def _train_method(task_name, m, config, seed, base, rl, progress):
-    """Train (or resume) method ``m`` of one seed on top of its RL run ``rl``; its eval dict."""
+def _train_method(task_name, m, config, seeds, bases, rls, progress):
+    """Train (or resume) method ``m`` of ``seeds`` on top of their RL runs ``rls``; their eval dicts."""
     if m != "rl":
         method, cfg = (VARIANTS[m][0], VARIANTS[m][1](config)) if m in VARIANTS else (m, config)
-        train.train(task_name, method, cfg, seed, os.path.join(base, m), resume=True, progress=progress,
-                    rl_result=rl)
-    with open(os.path.join(base, m, "eval.json")) as f:
-        return {**json.load(f), "seed": seed}
+        dirs = [os.path.join(b, m) for b in bases]
+        if len(seeds) == 1:
+            train.train(task_name, method, cfg, seeds[0], dirs[0], resume=True, progress=progress,
+                        rl_result=rls[0])
+        else:
+            train.train_seeds(task_name, method, cfg, seeds, dirs, resume=True, progress=progress, rl_results=rls)
+    out = []
+    for seed, base in zip(seeds, bases):
+        with open(os.path.join(base, m, "eval.json")) as f:
+            out.append({**json.load(f), "seed": seed})
+    return out
 
 
-def run_task(task_name, seeds, methods, runs_dir, quick=False, progress=True, backend=None):
+def _method_of(m):
+    return VARIANTS[m][0] if m in VARIANTS else m
+
+
+def run_task(task_name, seeds, methods, runs_dir, quick=False, progress=True, backend=None, batch_seeds=False):
+    """Every method of one task, the seeds one after the other, or with ``batch_seeds`` all seeds
+    of a method in one compiled program (``train.train_seeds``)."""
     config = task_config(task_name, quick, backend)
     results = {m: [] for m in methods}
     times = {m: 0.0 for m in methods}
-    for seed in seeds:
-        base = _seed_dir(runs_dir, task_name, seed)
+    for group in ([list(seeds)] if batch_seeds else [[s] for s in seeds]):
+        bases = [_seed_dir(runs_dir, task_name, s) for s in group]
         t0 = time.perf_counter()
-        rl = _train_rl(task_name, config, seed, base, progress)
+        rls = _train_rl(task_name, config, group, bases, progress)
         times["rl"] = times.get("rl", 0.0) + time.perf_counter() - t0
         for m in methods:
             t0 = time.perf_counter()
-            results[m].append(_train_method(task_name, m, config, seed, base, rl, progress))
+            results[m] += _train_method(task_name, m, config, group, bases, rls, progress)
             if m != "rl":
                 times[m] += time.perf_counter() - t0
     return config, results, times
 
 
 # ---------------------------------------------------------------------- several processes
-def _job(task_name, seed, m, runs_dir, quick, backend, progress, cache_dir):
-    """One (task, seed, method) of ``run_parallel``, in a worker process: the RL run is trained
-    (method ``rl``) or loaded from its run directory (every other method)."""
+def _job(task_name, seeds, m, runs_dir, quick, backend, progress, cache_dir):
+    """One (task, seeds, method) of ``run_parallel``, in a worker process: the RL runs are trained
+    (method ``rl``) or loaded from their run directories (every other method). Several seeds
+    are batched in one compiled program."""
     if cache_dir:
         from s3g_jax import cache
 
         cache.enable(cache_dir)
     t0 = time.perf_counter()
     config = task_config(task_name, quick, backend)
-    base = _seed_dir(runs_dir, task_name, seed)
+    bases = [_seed_dir(runs_dir, task_name, s) for s in seeds]
     if m == "rl":
-        rl = _train_rl(task_name, config, seed, base, progress)
+        rls = _train_rl(task_name, config, seeds, bases, progress)
     else:
-        rl = train.load_run(os.path.join(base, "rl"))
-    ev = _train_method(task_name, m, config, seed, base, rl, progress)
-    return ev, time.perf_counter() - t0
+        rls = [train.load_run(os.path.join(b, "rl")) for b in bases]
+    evs = _train_method(task_name, m, config, seeds, bases, rls, progress)
+    return evs, time.perf_counter() - t0
 
 
 # Methods that build on an RL run, started longest first (S3G's reward update is the most work).
@@ -152,25 +170,30 @@ _ORDER = ("s3g", "s3g_uniform", "oracle", "regression")
 
 
 def run_parallel(tasks, seeds, methods, runs_dir, jobs, quick=False, progress=True, backend=None, executor=None,
-                 on_update=None, timeline=None):
+                 on_update=None, timeline=None, batch_seeds=False):
     """Every (task, seed, method) of the table as a job in a pool of ``jobs`` worker processes.
 
     The RL runs start first; each (task, seed)'s other methods are queued as soon as its RL
     run is done (they load it from its run directory). Each job is exactly the sequential
     run's training of that method and seed, so the results are the same (up to the float32
-    reductions of a different machine load: none on one CPU). The workers share the
-    persistent compilation cache; on a GPU they allocate memory as they need it
-    (``XLA_PYTHON_CLIENT_PREALLOCATE=false``) instead of 75 % of the card each.
+    reductions of a different machine load: none on one CPU). With ``batch_seeds`` a job is
+    (task, method) with all seeds in one compiled program (``train.train_seeds``; where a
+    method's seeds cannot share one, ``methods.seed_batchable``, one job per seed): a third of
+    the compilations and processes for three seeds, the numbers of the batched run. The
+    workers share the persistent compilation cache; on a GPU they allocate memory as they
+    need it (``XLA_PYTHON_CLIENT_PREALLOCATE=false``) instead of 75 % of the card each.
 
     ``executor``: a ``concurrent.futures`` executor to use instead of the process pool.
     ``on_update(results)``: called with the results so far after every finished job.
-    ``timeline``: a list to which every finished job appends {task, seed, method, queued_s,
+    ``timeline``: a list to which every finished job appends {task, seeds, method, queued_s,
     done_s (seconds since the start), job_s (its own wall time)}.
     Returns ``{task: (config, {method: [eval per seed]}, {method: seconds summed over jobs})}``;
     raises ``RuntimeError`` naming the failed jobs after the others have finished.
     """
     import concurrent.futures as cf
     import multiprocessing
+
+    from s3g_jax.algo import methods as methods_lib
 
     os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
     cache_dir = jax.config.jax_compilation_cache_dir
@@ -180,6 +203,7 @@ def run_parallel(tasks, seeds, methods, runs_dir, jobs, quick=False, progress=Tr
     evals, times, failed, pending = {}, {t: {m: 0.0 for m in methods} for t in tasks}, [], {}
     t_start, started = time.perf_counter(), {}
     timeline = [] if timeline is None else timeline
+    groups = [tuple(seeds)] if batch_seeds else [(s,) for s in seeds]
 
     def collected():
         out = {}
@@ -189,31 +213,40 @@ def run_parallel(tasks, seeds, methods, runs_dir, jobs, quick=False, progress=Tr
                 out[t] = (task_config(t, quick, backend), results, times[t])
         return out
 
-    def submit(t, s, m):
-        fut = executor.submit(_job, t, s, m, runs_dir, quick, backend, progress, cache_dir)
-        pending[fut] = (t, s, m)
-        started[t, s, m] = time.perf_counter() - t_start
+    def submit(t, group, m):
+        fut = executor.submit(_job, t, list(group), m, runs_dir, quick, backend, progress, cache_dir)
+        pending[fut] = (t, group, m)
+        started[t, group, m] = time.perf_counter() - t_start
+
+    def name(t, group, m):
+        return f"{t} seed{'s' if len(group) > 1 else ''} {','.join(map(str, group))} {m}"
 
     try:
         for t in tasks:
-            for s in seeds:
-                submit(t, s, "rl")
+            for group in groups:
+                submit(t, group, "rl")
         while pending:
             done, _ = cf.wait(pending, return_when=cf.FIRST_COMPLETED)
             for fut in done:
-                t, s, m = pending.pop(fut)
+                t, group, m = pending.pop(fut)
                 try:
-                    evals[t, s, m], seconds = fut.result()
+                    evs, seconds = fut.result()
                 except Exception as e:  # noqa: BLE001 - reported with the job's name below
-                    failed.append(f"{t} seed {s} {m}: {type(e).__name__}: {e}")
+                    failed.append(f"{name(t, group, m)}: {type(e).__name__}: {e}")
                     continue
+                for s, ev in zip(group, evs):
+                    evals[t, s, m] = ev
                 times[t][m] = times[t].get(m, 0.0) + seconds
-                timeline.append({"task": t, "seed": s, "method": m, "queued_s": started[t, s, m],
+                timeline.append({"task": t, "seeds": list(group), "method": m, "queued_s": started[t, group, m],
                                  "done_s": time.perf_counter() - t_start, "job_s": seconds})
                 if m == "rl":
                     for m2 in sorted((x for x in methods if x != "rl"),
                                      key=lambda x: _ORDER.index(x) if x in _ORDER else len(_ORDER)):
-                        submit(t, s, m2)
+                        if len(group) == 1 or methods_lib.seed_batchable(t, _method_of(m2)):
+                            submit(t, group, m2)
+                        else:
+                            for s in group:
+                                submit(t, (s,), m2)
                 if on_update is not None:
                     on_update(collected())
     finally:
@@ -319,9 +352,10 @@ def plot_figure3(task_name, config, results, path):
 
 
 def main(tasks=None, seeds=3, out_dir="docs/results", methods=None, quick=False, runs_dir=None, backend=None,
-         jobs=1):
+         jobs=1, batch_seeds=False):
     """Run the table. ``jobs`` > 1: that many worker processes (``run_parallel``; for a machine
-    with cores and device memory to spare, e.g. a GPU host); 1: the tasks one after the other."""
+    with cores and device memory to spare, e.g. a GPU host); 1: the tasks one after the other.
+    ``batch_seeds``: the seeds of each method in one compiled program (``train.train_seeds``)."""
     tasks = tasks or list(experiments.TASKS)
     methods = tuple(methods or METHODS)
     if "rl" not in methods:
@@ -338,7 +372,7 @@ def main(tasks=None, seeds=3, out_dir="docs/results", methods=None, quick=False,
 
         try:
             all_results = run_parallel(tasks, seeds, methods, runs_dir, jobs, quick, backend=backend, on_update=write,
-                                       timeline=timeline)
+                                       timeline=timeline, batch_seeds=batch_seeds)
         except JobsFailed as e:
             write(e.results, True)
             raise
@@ -346,7 +380,7 @@ def main(tasks=None, seeds=3, out_dir="docs/results", methods=None, quick=False,
         return
     all_results = {}
     for t in tasks:  # the outputs are rewritten after every task, so a partial run leaves a partial table
-        all_results[t] = run_task(t, seeds, methods, runs_dir, quick, backend=backend)
+        all_results[t] = run_task(t, seeds, methods, runs_dir, quick, backend=backend, batch_seeds=batch_seeds)
         write_outputs(all_results, out_dir, seeds, time.perf_counter() - t0)
 
 
@@ -415,6 +449,9 @@ if __name__ == "__main__":
     p.add_argument("--backend", choices=("mjx", "native"), help="physics backend of every run")
     p.add_argument("--jobs", type=int, default=1,
                    help="worker processes training (task, seed, method) jobs at once (default 1: one after the other)")
+    p.add_argument("--batch-seeds", action="store_true",
+                   help="train the seeds of each method in one compiled program (vmap over seeds; fewer "
+                        "compilations and processes, for a GPU); default: one seed after the other")
     p.add_argument("--merge", nargs="*", help="join these table1.json files into --out instead of running")
     p.add_argument("--collect", metavar="RUNS", help="build the table from the finished runs in RUNS, no training")
     a = p.parse_args()
@@ -430,4 +467,4 @@ if __name__ == "__main__":
     # Through the imported module, so that worker processes find its functions by their module name.
     from experiments import table1 as _module
 
-    _module.main(a.tasks, a.seeds, a.out, a.methods, a.quick, a.runs, a.backend, a.jobs)
+    _module.main(a.tasks, a.seeds, a.out, a.methods, a.quick, a.runs, a.backend, a.jobs, a.batch_seeds)

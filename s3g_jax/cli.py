@@ -261,7 +261,7 @@ def cmd_table(args):
     _check_positive("--seeds", args.seeds)
     _check_positive("--jobs", args.jobs)
     table1.main(tasks=args.tasks, seeds=args.seeds, out_dir=args.out, methods=args.methods, quick=args.quick,
-                jobs=args.jobs)
+                jobs=args.jobs, backend=args.backend, batch_seeds=args.batch_seeds)
 
 
 def cmd_render(args):
@@ -453,6 +453,11 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--jobs", type=int, default=1,
                     help="worker processes training (task, seed, method) jobs at once (default 1; more where "
                          "cores and device memory are to spare, e.g. a GPU host)")
+    sp.add_argument("--batch-seeds", action="store_true",
+                    help="train each method's seeds in one compiled program (vmap over seeds: fewer compilations "
+                         "and processes, for a GPU); default: one seed after the other")
+    sp.add_argument("--backend", choices=("mjx", "native"), default=None,
+                    help="physics of every run (default: each task's config; native is the fast one on a CPU)")
     sp.set_defaults(func=cmd_table)
 
     sp = sub.add_parser("render", parents=[imports], help="a GIF/MP4 of a trained policy's rollouts",

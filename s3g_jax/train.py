@@ -532,6 +532,108 @@ def _needs_rl(method: str, config) -> bool:
     return method in ("s3g", "regression") or (method == "oracle" and config.init_from_rl)
 
 
+def _open_run(task_name, method, config, seed, out_dir, resume, overwrite, rl_result, keep):
+    """Check and (re)write ``out_dir``'s config.json; its checkpoints and the RL run's directory."""
+    os.makedirs(out_dir, exist_ok=True)
+    ckpt = _Checkpoints(os.path.join(out_dir, "checkpoints"), keep)
+    if overwrite:
+        _clear(out_dir)
+    elif not resume and (ckpt.steps() or os.path.exists(os.path.join(out_dir, "metrics.jsonl"))):
+        raise CheckpointError(f"{out_dir} holds an earlier run: pass --resume to continue it, --overwrite to "
+                              f"start afresh, or use another --out")
+
+    from s3g_jax import registry
+
+    meta = {"task": task_name, "method": method, "seed": seed, "config": config_to_dict(config)}
+    if registry.source(task_name):
+        meta["source"] = registry.source(task_name)
+    rl_dir = None
+    if _needs_rl(method, config):
+        rl_dir = os.path.join(out_dir, "rl") if rl_result is None else getattr(rl_result, "run_dir", None)
+        if rl_dir is not None:
+            meta["rl_dir"] = os.path.relpath(os.path.abspath(rl_dir), os.path.abspath(out_dir))
+    _check_config(out_dir, meta, resume)
+    return ckpt, rl_dir
+
+
+def _start_state(trainer, ckpt, metrics_path, resume):
+    """(first iteration to run, state, metrics history) of a fresh or resumed run."""
+    start, state = 0, None
+    if resume and ckpt.steps():
+        abstract = _abstract(jax.eval_shape(trainer.init))
+        start, state = ckpt.restore_latest(abstract)
+        history = [r for r in _read_metrics(metrics_path) if r["iteration"] < start]
+        _write_metrics(metrics_path, history)
+    else:
+        history = []
+        if os.path.exists(metrics_path):
+            os.remove(metrics_path)
+    state = _initial_state(trainer) if state is None else mdgps.commit(state)
+    return start, state, history
+
+
+def _samples_per_iteration(trainer, method) -> int:
+    inner = trainer.algo.algo if hasattr(trainer.algo, "algo") else trainer.algo
+    return inner.M * trainer.config.part(method).num_samples
+
+
+def _check_finite(run: dict, i: int, host: dict) -> None:
+    """Raise ``TrainingDiverged`` if one iteration's host metrics hold a non-finite quantity."""
+    bad = non_finite(host)
+    if bad:
+        kept = (f"the last good checkpoint (after iteration {i}) is kept in {run['ckpt'].directory}"
+                if i > 0 else "no checkpoint was written")
+        raise methods.TrainingDiverged(
+            f"{run['label']}: training diverged at iteration {i + 1} of {run['iterations']}: non-finite "
+            f"{', '.join(bad)}; {kept}. Try a smaller step (kl_step) or different settings")
+
+
+def _record(run: dict, i: int, host: dict, state, elapsed: float, compile_s: float) -> dict:
+    """Checkpoint ``state`` after iteration ``i`` and log its metrics row (``host``, checked finite).
+
+    ``run``: label, method, iterations, ckpt, metrics_path, history, writer, per_iter.
+    """
+    run["ckpt"].save(i + 1, state)
+    row = _summary_row(i, host, (i + 1) * run["per_iter"], elapsed, compile_s)
+    with open(run["metrics_path"], "a") as f:
+        f.write(json.dumps(row) + "\n")
+    run["history"].append(row)
+    writer = run["writer"]
+    if writer is not None:
+        for k, v in row.items():
+            if isinstance(v, (int, float)) and not isinstance(v, bool) and k != "iteration":
+                writer.scalar(f"{run['method']}/{k}", v, i + 1)
+        writer.flush()
+    return row
+
+
+def _finish(trainer, method, config, seed, out_dir, state, history, start, end, ran, evaluate):
+    """The run's result; after the last iteration, its evaluation (eval.json) and learning curve."""
+    result = methods.RunResult(method, trainer.task, seed, trainer, state, history)
+    result.run_dir = out_dir
+    result.iterations_done = max(start, end)
+    eval_path = os.path.join(out_dir, "eval.json")
+    if evaluate and end == trainer.iterations and (ran or not os.path.exists(eval_path)):
+        cfg = trainer.config.part(method)
+        ev = evaluate_lib.evaluate(trainer.task, result.policy, jax.random.PRNGKey(10_000 + seed),
+                                   config.eval_rollouts, backend=cfg.backend, smooth_noise=cfg.smooth_noise,
+                                   noise=config.eval_noise)
+        write_eval(out_dir, ev)
+        plot_learning_curve(history, os.path.join(out_dir, "learning_curve.png"),
+                            f"{trainer.task.name} / {method}")
+    return result
+
+
+def _check_train_args(task_name, method, config, stop_after):
+    methods._check_method(method)
+    if config is None:
+        config = _default_config(task_name)
+    config.validate()
+    if stop_after is not None and stop_after < 0:
+        raise ValueError(f"stop_after must be >= 0, got {stop_after}")
+    return config
+
+
 def train(task_name: str, method: str, config=None, seed: int = 0, out_dir: Optional[str] = None,
           resume: bool = False, progress: bool = True, tensorboard: bool = False, keep: int = 3,
           stop_after: Optional[int] = None, evaluate: bool = True, rl_result=None,
@@ -548,61 +650,23 @@ def train(task_name: str, method: str, config=None, seed: int = 0, out_dir: Opti
     Raises ``CheckpointError`` (incompatible or unreadable run directory) and
     ``methods.TrainingDiverged`` (a non-finite quantity; the last good checkpoint is kept).
     """
-    methods._check_method(method)
-    if config is None:
-        config = _default_config(task_name)
-    config.validate()
-    if stop_after is not None and stop_after < 0:
-        raise ValueError(f"stop_after must be >= 0, got {stop_after}")
+    config = _check_train_args(task_name, method, config, stop_after)
     if out_dir is None:
         return methods.run(task_name, method, config, seed, rl_result)
-    os.makedirs(out_dir, exist_ok=True)
-    ckpt = _Checkpoints(os.path.join(out_dir, "checkpoints"), keep)
-    if overwrite:
-        _clear(out_dir)
-    elif not resume and (ckpt.steps() or os.path.exists(os.path.join(out_dir, "metrics.jsonl"))):
-        raise CheckpointError(f"{out_dir} holds an earlier run: pass --resume to continue it, --overwrite to "
-                              f"start afresh, or use another --out")
-
-    from s3g_jax import registry
-
-    meta = {"task": task_name, "method": method, "seed": seed, "config": config_to_dict(config)}
-    if registry.source(task_name):
-        meta["source"] = registry.source(task_name)
-    needs_rl = _needs_rl(method, config)
-    rl_dir = None
-    if needs_rl:
-        rl_dir = os.path.join(out_dir, "rl") if rl_result is None else getattr(rl_result, "run_dir", None)
-        if rl_dir is not None:
-            meta["rl_dir"] = os.path.relpath(os.path.abspath(rl_dir), os.path.abspath(out_dir))
-    _check_config(out_dir, meta, resume)
-    if needs_rl and rl_result is None:
+    ckpt, rl_dir = _open_run(task_name, method, config, seed, out_dir, resume, overwrite, rl_result, keep)
+    if _needs_rl(method, config) and rl_result is None:
         rl_result = train(task_name, "rl", config, seed, rl_dir, resume=resume, progress=progress,
                           tensorboard=tensorboard, keep=keep, evaluate=evaluate)
 
     trainer = _trainer(task_name, method, config, seed, rl_result)
     metrics_path = os.path.join(out_dir, "metrics.jsonl")
-    start, state = 0, None
-    if resume and ckpt.steps():
-        abstract = _abstract(jax.eval_shape(trainer.init))
-        start, state = ckpt.restore_latest(abstract)
-        history = [r for r in _read_metrics(metrics_path) if r["iteration"] < start]
-        _write_metrics(metrics_path, history)
-    else:
-        history = []
-        if os.path.exists(metrics_path):
-            os.remove(metrics_path)
-    if state is None:
-        state = _initial_state(trainer)
-    else:
-        state = mdgps.commit(state)
-
+    start, state, history = _start_state(trainer, ckpt, metrics_path, resume)
     writer = EventWriter(os.path.join(out_dir, "tensorboard")) if tensorboard else None
     label = f"{task_name}/{method} seed {seed}"
     bar = Progress(label, trainer.iterations, progress)
-    cfg = trainer.config.part(method)
-    inner = trainer.algo.algo if hasattr(trainer.algo, "algo") else trainer.algo
-    per_iter = inner.M * cfg.num_samples
+    run = {"label": label, "method": method, "iterations": trainer.iterations, "ckpt": ckpt,
+           "metrics_path": metrics_path, "history": history, "writer": writer,
+           "per_iter": _samples_per_iteration(trainer, method)}
     end = trainer.iterations if stop_after is None else min(trainer.iterations, stop_after)
     ran = 0
     try:
@@ -612,41 +676,113 @@ def train(task_name: str, method: str, config=None, seed: int = 0, out_dir: Opti
             host = jax.device_get(metrics)
             elapsed = time.perf_counter() - t0
             compile_s = elapsed if i == start else 0.0  # the first call of this process compiles
-            bad = non_finite(host)
-            if bad:
-                kept = (f"the last good checkpoint (after iteration {i}) is kept in {ckpt.directory}"
-                        if i > 0 else "no checkpoint was written")
-                raise methods.TrainingDiverged(
-                    f"{label}: training diverged at iteration {i + 1} of {trainer.iterations}: non-finite "
-                    f"{', '.join(bad)}; {kept}. Try a smaller step (kl_step) or different settings")
+            _check_finite(run, i, host)
+            row = _record(run, i, host, new_state, elapsed, compile_s)
             state = new_state
-            ckpt.save(i + 1, state)
-            row = _summary_row(i, host, (i + 1) * per_iter, elapsed, compile_s)
-            with open(metrics_path, "a") as f:
-                f.write(json.dumps(row) + "\n")
-            history.append(row)
-            if writer is not None:
-                for k, v in row.items():
-                    if isinstance(v, (int, float)) and not isinstance(v, bool) and k != "iteration":
-                        writer.scalar(f"{method}/{k}", v, i + 1)
-                writer.flush()
             bar.update(i, row)
             ran += 1
     finally:
         ckpt.close()
         if writer is not None:
             writer.close()
-    result = methods.RunResult(method, trainer.task, seed, trainer, state, history)
-    result.run_dir = out_dir
-    result.iterations_done = max(start, end)
-    eval_path = os.path.join(out_dir, "eval.json")
-    if evaluate and end == trainer.iterations and (ran or not os.path.exists(eval_path)):
-        ev = evaluate_lib.evaluate(trainer.task, result.policy, jax.random.PRNGKey(10_000 + seed),
-                                   config.eval_rollouts, backend=cfg.backend, smooth_noise=cfg.smooth_noise,
-                                   noise=config.eval_noise)
-        write_eval(out_dir, ev)
-        plot_learning_curve(history, os.path.join(out_dir, "learning_curve.png"), f"{task_name} / {method}")
-    return result
+    return _finish(trainer, method, config, seed, out_dir, state, history, start, end, ran, evaluate)
+
+
+def seed_batchable(trainer: methods.Trainer) -> bool:
+    """Whether ``trainer``'s compiled iteration serves every seed of its method: true unless its
+    optimiser closes over seed-specific data (the vision task's S3G and regression read the
+    frozen conv features of their own seed's RL network)."""
+    inner = trainer.algo.algo if hasattr(trainer.algo, "algo") else trainer.algo
+    return inner.context_fn is None
+
+
+def train_seeds(task_name: str, method: str, config=None, seeds=(0, 1, 2), out_dirs=None,
+                resume: bool = False, progress: bool = True, keep: int = 3, stop_after: Optional[int] = None,
+                evaluate: bool = True, rl_results=None, overwrite: bool = False) -> list:
+    """``train`` for several seeds of one method at once: ONE compiled program steps them all.
+
+    Each seed's state is built as ``train`` builds it (its own PRNG key, network seed, RL run,
+    demonstrations), the S states are stacked on a leading axis, and every iteration is
+    ``jax.vmap`` of the method's iteration (``parallel.seeds_iteration``): one compilation and
+    one program instead of S. Each seed keeps its own run directory (``out_dirs[i]``, the layout
+    of ``train``, loadable by ``load_run``) with its checkpoints, metrics and evaluation. The
+    values agree with S separate runs up to float32 rounding (batched reductions may add in
+    another order), so long runs are statistically, not bitwise, the same.
+
+    Where the iteration closes over seed-specific data (``seed_batchable`` is false: the vision
+    task's S3G and regression), the seeds are trained one after the other by ``train``.
+    rl_results: the seeds' RL runs (default: trained, batched, in ``out_dirs[i]/rl``).
+    Resuming needs every seed's newest checkpoint at the same iteration.
+    Returns the seeds' ``RunResult``s.
+    """
+    from s3g_jax import parallel
+
+    config = _check_train_args(task_name, method, config, stop_after)
+    seeds = [int(s) for s in seeds]
+    if not seeds:
+        raise ValueError("train_seeds: seeds is empty; pass at least one seed")
+    if out_dirs is None or len(out_dirs) != len(seeds):
+        raise ValueError(f"train_seeds: pass one out_dir per seed ({len(seeds)} seeds, "
+                         f"{None if out_dirs is None else len(out_dirs)} out_dirs)")
+    if rl_results is not None and len(rl_results) != len(seeds):
+        raise ValueError(f"train_seeds: pass one rl_result per seed ({len(seeds)} seeds, {len(rl_results)} given)")
+    opened = [_open_run(task_name, method, config, s, d, resume, overwrite,
+                        None if rl_results is None else rl_results[k], keep)
+              for k, (s, d) in enumerate(zip(seeds, out_dirs))]
+    if _needs_rl(method, config) and rl_results is None:
+        rl_results = train_seeds(task_name, "rl", config, seeds, [rl_dir for _, rl_dir in opened], resume=resume,
+                                 progress=progress, keep=keep, evaluate=evaluate)
+    rls = [None] * len(seeds) if rl_results is None else list(rl_results)
+    trainers = [_trainer(task_name, method, config, s, rl) for s, rl in zip(seeds, rls)]
+    if len(seeds) == 1 or not all(seed_batchable(t) for t in trainers):
+        for ckpt, _ in opened:
+            ckpt.close()
+        return [train(task_name, method, config, s, d, resume=True, progress=progress, keep=keep,
+                      stop_after=stop_after, evaluate=evaluate, rl_result=rl)
+                for s, d, rl in zip(seeds, out_dirs, rls)]
+
+    paths = [os.path.join(d, "metrics.jsonl") for d in out_dirs]
+    starts, states, histories = zip(*[_start_state(t, ckpt, p, resume)
+                                      for t, (ckpt, _), p in zip(trainers, opened, paths)])
+    if len(set(starts)) > 1:
+        for ckpt, _ in opened:
+            ckpt.close()
+        raise CheckpointError(
+            f"cannot resume seeds {seeds} of {task_name}/{method} together: their newest checkpoints are after "
+            f"iterations {list(starts)}; resume them one by one (train, or the table without --batch-seeds)")
+    start = starts[0]
+    state = mdgps.commit(parallel.stack_seeds(states))
+    step = parallel.seeds_iteration(trainers[0].algo)
+    label = f"{task_name}/{method} seeds {','.join(map(str, seeds))}"
+    bar = Progress(label, trainers[0].iterations, progress)
+    runs = [{"label": f"{task_name}/{method} seed {s}", "method": method, "iterations": t.iterations,
+             "ckpt": ckpt, "metrics_path": p, "history": h, "writer": None,
+             "per_iter": _samples_per_iteration(t, method)}
+            for s, t, (ckpt, _), p, h in zip(seeds, trainers, opened, paths, histories)]
+    end = trainers[0].iterations if stop_after is None else min(trainers[0].iterations, stop_after)
+    ran = 0
+    try:
+        for i in range(start, end):
+            t0 = time.perf_counter()
+            new_state, metrics = step(state)
+            host = jax.device_get(metrics)
+            elapsed = time.perf_counter() - t0
+            compile_s = elapsed if i == start else 0.0
+            hosts = [parallel.select_seed(host, k) for k in range(len(runs))]
+            for run, h in zip(runs, hosts):  # every seed checked before any is checkpointed
+                _check_finite(run, i, h)
+            saved = jax.device_get(new_state)
+            rows = [_record(run, i, h, jax.tree.map(lambda a: np.asarray(a[k]), saved), elapsed, compile_s)
+                    for k, (run, h) in enumerate(zip(runs, hosts))]
+            state = new_state
+            bar.update(i, {**rows[0], "success_train": float(np.mean([r["success_train"] for r in rows]))})
+            ran += 1
+    finally:
+        for ckpt, _ in opened:
+            ckpt.close()
+    return [_finish(t, method, config, s, d, mdgps.commit(parallel.select_seed(state, k)), run["history"], start,
+                    end, ran, evaluate)
+            for k, (t, s, d, run) in enumerate(zip(trainers, seeds, out_dirs, runs))]
 
 
 def write_eval(out_dir: str, ev: dict) -> None:

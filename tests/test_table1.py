@@ -47,3 +47,56 @@ def test_parallel_jobs_match_the_sequential_run_and_name_failed_jobs(tmp_path):
 def test_bad_jobs_value():
     with pytest.raises(ValueError, match="jobs must be >= 1"):
         table1.main(["reacher_mass"], [0], jobs=0)
+
+
+class _RecordingExecutor:
+    """Runs no training: records the jobs submitted and completes each at once."""
+
+    def __init__(self):
+        self.jobs = []
+
+    def submit(self, fn, task, seeds, method, *rest):
+        import concurrent.futures as cf
+
+        self.jobs.append((task, tuple(seeds), method))
+        fut = cf.Future()
+        fut.set_result(([{"test": [1.0], "test_values": [0.0], "seed": s} for s in seeds], 0.0))
+        return fut
+
+
+def test_batched_jobs_group_the_seeds_where_the_iteration_allows(tmp_path):
+    ex = _RecordingExecutor()
+    out = table1.run_parallel(["reacher_vision", "obstacle"], [0, 1, 2], ("rl", "s3g", "regression", "oracle"),
+                              str(tmp_path), 2, executor=ex, batch_seeds=True)
+    jobs = set(ex.jobs)
+    assert len(jobs) == len(ex.jobs)
+    assert {j for j in jobs if j[0] == "obstacle"} == {("obstacle", (0, 1, 2), m)
+                                                        for m in ("rl", "s3g", "regression", "oracle")}
+    # the vision task's S3G and regression read their own seed's RL features: one job per seed
+    assert {j for j in jobs if j[0] == "reacher_vision"} == (
+        {("reacher_vision", (0, 1, 2), m) for m in ("rl", "oracle")}
+        | {("reacher_vision", (s,), m) for s in (0, 1, 2) for m in ("s3g", "regression")})
+    assert ex.jobs.index(("reacher_vision", (0, 1, 2), "rl")) < ex.jobs.index(("reacher_vision", (1,), "s3g"))
+    assert [r["seed"] for r in out["reacher_vision"][1]["s3g"]] == [0, 1, 2]
+    # without batching, one job per seed as before
+    ex = _RecordingExecutor()
+    table1.run_parallel(["obstacle"], [0, 1], ("rl", "s3g"), str(tmp_path), 2, executor=ex)
+    assert sorted(ex.jobs) == sorted(("obstacle", (s,), m) for s in (0, 1) for m in ("rl", "s3g"))
+
+
+def test_batched_seeds_table(tmp_path):
+    """The table with each method's seeds in one compiled program: every seed's run directory
+    and eval, the table over both seeds."""
+    runs, out = str(tmp_path / "runs"), str(tmp_path / "out")
+    table1.main(["reacher_mass"], [0, 1], out, ("s3g",), quick=True, runs_dir=runs, backend="native",
+                batch_seeds=True)
+    with open(os.path.join(out, "table1.json")) as f:
+        doc = json.load(f)
+    for m in ("rl", "s3g"):
+        assert doc["summary"]["reacher_mass"][m]["seeds"] == [0, 1]
+        for s in (0, 1):
+            with open(os.path.join(runs, "reacher_mass", f"seed{s}", m, "config.json")) as f:
+                assert json.load(f)["seed"] == s
+    # the S3G runs record the RL runs they started from
+    with open(os.path.join(runs, "reacher_mass", "seed1", "s3g", "config.json")) as f:
+        assert json.load(f)["rl_dir"] == os.path.join("..", "rl")

@@ -15,6 +15,7 @@ import pytest
 from s3g_jax import cli, registry, train
 from s3g_jax.algo import methods
 
+from test_parallel import assert_states_close
 from test_registry import EXAMPLE, TINY, tiny_config
 
 TASK = "point_damping"
@@ -205,3 +206,39 @@ def test_stop_after_zero_and_missing_checkpoint(tmp_path, capsys):
     assert "has no checkpoint yet" in capsys.readouterr().err
     assert cli.main(["eval", str(tmp_path / "nothing")]) == 2
     assert "is not a run directory" in capsys.readouterr().err
+
+
+def test_train_seeds_batched_equal_separate_runs_and_resume(full, tmp_path):
+    """Two seeds in one compiled program: each seed's run directory holds what its own run writes
+    (after one iteration up to the float32 rounding of the batched program; longer runs drift
+    apart as any two summation orders do), loads back, and resumes bit for bit."""
+    part = [str(tmp_path / "p" / f"seed{s}") for s in (0, 1)]
+    first = train.train_seeds(TASK, "rl", tiny_config(), [0, 1], part, progress=False, stop_after=1)
+    assert [r.seed for r in first] == [0, 1] and not os.path.exists(os.path.join(part[0], "eval.json"))
+    for r, d in zip(first, part):
+        alone = train.train(TASK, "rl", tiny_config(), r.seed, str(tmp_path / f"alone{r.seed}"), progress=False,
+                            stop_after=1)
+        assert_states_close(r.trainer.algo, r.state, alone.state, what=f"seed {r.seed} ")
+        rows, ref = read(os.path.join(d, "metrics.jsonl")), alone.history
+        assert [x["samples"] for x in rows] == [x["samples"] for x in ref] == [10]
+        np.testing.assert_allclose(rows[0]["true_cost"], ref[0]["true_cost"], rtol=1e-4)
+        assert read(os.path.join(d, "config.json"))["seed"] == r.seed
+        assert_same_state(train.load_run(d).state, r.state)
+    # the seeds really differ
+    assert not np.allclose(np.asarray(first[0].state.traj.k), np.asarray(first[1].state.traj.k))
+    # resumed, batched: the uninterrupted batched run, bit for bit, evaluated in each run directory
+    resumed = train.train_seeds(TASK, "rl", tiny_config(), [0, 1], part, progress=False, resume=True)
+    dirs = [str(tmp_path / "b" / f"seed{s}") for s in (0, 1)]
+    whole = train.train_seeds(TASK, "rl", tiny_config(), [0, 1], dirs, progress=False)
+    for r, ref, d, p in zip(resumed, whole, dirs, part):
+        assert_same_state(r.state, ref.state)
+        assert strip_timing(read(os.path.join(p, "metrics.jsonl"))) == strip_timing(ref.history)
+        assert read(os.path.join(p, "eval.json")) == read(os.path.join(d, "eval.json"))
+        assert set(read(os.path.join(d, "eval.json"))) == {"labeled", "unlabeled", "test", "test_values"}
+    # seeds whose newest checkpoints differ cannot be resumed together
+    odd = [str(tmp_path / "o" / f"seed{s}") for s in (0, 1)]
+    train.train(TASK, "rl", tiny_config(), 0, odd[0], progress=False, stop_after=1)
+    with pytest.raises(train.CheckpointError, match=r"after iterations \[1, 0\]"):
+        train.train_seeds(TASK, "rl", tiny_config(), [0, 1], odd, progress=False, resume=True)
+    with pytest.raises(ValueError, match="one out_dir per seed"):
+        train.train_seeds(TASK, "rl", tiny_config(), [0, 1], dirs[:1])

@@ -177,6 +177,14 @@ def build(task_name: str, method: str, config=None, seed: int = 0, rl_result: Op
     return Trainer(method, task, config, seed, algo, cfg.iterations, algo.init, rl_result)
 
 
+def seed_batchable(task_name: str, method: str) -> bool:
+    """Whether the seeds of ``method`` on ``task_name`` can share one compiled iteration (a
+    ``jax.vmap`` over seeds, ``train.train_seeds``): yes, but for S3G and regression on a vision
+    task, whose learned reward reads the frozen conv features of the seed's own RL network."""
+    _check_method(method)
+    return method in ("rl", "oracle") or envs.make(task_name).image_shape is None
+
+
 def _cost_module(task, config):
     return cost_net.CostNet(wu=(config.ioc.wu,) * task.dU, hidden=tuple(config.ioc.hidden),
                             feature_dim=config.ioc.feature_dim)
