@@ -181,7 +181,8 @@ def run_parallel(tasks, seeds, methods, runs_dir, jobs, quick=False, progress=Tr
     method's seeds cannot share one, ``methods.seed_batchable``, one job per seed): a third of
     the compilations and processes for three seeds, the numbers of the batched run. The
     workers share the persistent compilation cache; on a GPU they allocate memory as they
-    need it (``XLA_PYTHON_CLIENT_PREALLOCATE=false``) instead of 75 % of the card each.
+    need it (``XLA_PYTHON_CLIENT_PREALLOCATE=false``) instead of 75 % of the card each, and the
+    native backend's thread pools take each its share of the cores (``S3G_NATIVE_THREADS``).
 
     ``executor``: a ``concurrent.futures`` executor to use instead of the process pool.
     ``on_update(results)``: called with the results so far after every finished job.
@@ -196,6 +197,8 @@ def run_parallel(tasks, seeds, methods, runs_dir, jobs, quick=False, progress=Tr
     from s3g_jax.algo import methods as methods_lib
 
     os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
+    # The native backend's thread pools: each worker its share of the cores.
+    os.environ.setdefault("S3G_NATIVE_THREADS", str(max(1, (os.cpu_count() or 1) // jobs)))
     cache_dir = jax.config.jax_compilation_cache_dir
     own = executor is None
     if own:

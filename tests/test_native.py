@@ -7,6 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from s3g_jax.envs import native
 from s3g_jax.envs.native import native_reset, native_step
 from s3g_jax.envs.reacher import make_reacher_mass, make_reacher_vision
 
@@ -162,3 +163,13 @@ def test_heavy_arms_at_joint_limits_match_mjx():
     (_, (mq, _, _, _)), (_, (nq, _, _, _)) = mjx_rollout(task, params, U), native_rollout(task, params, U)
     assert np.abs(nq[-1]).max() > 3.0  # at the limits
     np.testing.assert_allclose(mq, nq, atol=5e-3)
+
+
+def test_native_threads_from_the_environment(monkeypatch):
+    monkeypatch.delenv(native.THREADS_ENV, raising=False)
+    assert native.default_threads() == 0
+    monkeypatch.setenv(native.THREADS_ENV, "3")
+    assert native.default_threads() == 3
+    monkeypatch.setenv(native.THREADS_ENV, "many")
+    with pytest.raises(ValueError, match="S3G_NATIVE_THREADS='many'"):
+        native.default_threads()

@@ -25,6 +25,7 @@ cross the boundary as float32; the simulation itself runs in float64.
 from __future__ import annotations
 
 import hashlib
+import os
 import threading
 from typing import Dict, Tuple
 
@@ -76,7 +77,28 @@ class _Sim:
         self.params_digest = digest
 
 
+THREADS_ENV = "S3G_NATIVE_THREADS"
+
+
+def default_threads() -> int:
+    """Threads of a batch called with ``nthread=0``: the ``S3G_NATIVE_THREADS`` environment
+    variable if set (several training processes sharing the cores set it to their share), else
+    0 (MuJoCo's choice: every core)."""
+    value = os.environ.get(THREADS_ENV, "")
+    if not value:
+        return 0
+    try:
+        n = int(value)
+    except ValueError:
+        n = -1
+    if n < 0:
+        raise ValueError(f"environment variable {THREADS_ENV}={value!r}: must be a whole number >= 0 "
+                         f"(0: every core); unset it or fix it")
+    return n
+
+
 def _sim(task, nsim: int, nthread: int) -> _Sim:
+    nthread = nthread or default_threads()
     key = (id(task), nsim, nthread)
     with _LOCK:
         sim = _BATCHES.get(key)
