@@ -236,6 +236,12 @@ def run_parallel(tasks, seeds, methods, runs_dir, jobs, quick=False, progress=Tr
                     evs, seconds = fut.result()
                 except Exception as e:  # noqa: BLE001 - reported with the job's name below
                     failed.append(f"{name(t, group, m)}: {type(e).__name__}: {e}")
+                    # seeds of a batched job that did finish (the others had no demonstrations, say)
+                    for s in group if len(group) > 1 else ():
+                        path = os.path.join(_seed_dir(runs_dir, t, s), m, "eval.json")
+                        if os.path.exists(path):
+                            with open(path) as f:
+                                evals[t, s, m] = {**json.load(f), "seed": s}
                     continue
                 for s, ev in zip(group, evs):
                     evals[t, s, m] = ev

@@ -712,7 +712,9 @@ def train_seeds(task_name: str, method: str, config=None, seeds=(0, 1, 2), out_d
     Where the iteration closes over seed-specific data (``seed_batchable`` is false: the vision
     task's S3G and regression), the seeds are trained one after the other by ``train``.
     rl_results: the seeds' RL runs (default: trained, batched, in ``out_dirs[i]/rl``).
-    Resuming needs every seed's newest checkpoint at the same iteration.
+    Resuming needs every seed's newest checkpoint at the same iteration. A seed whose RL policy
+    left no demonstrations (``methods.NoDemonstrations``) does not stop the others: they are
+    trained, then the error names it.
     Returns the seeds' ``RunResult``s.
     """
     from s3g_jax import parallel
@@ -733,7 +735,22 @@ def train_seeds(task_name: str, method: str, config=None, seeds=(0, 1, 2), out_d
         rl_results = train_seeds(task_name, "rl", config, seeds, [rl_dir for _, rl_dir in opened], resume=resume,
                                  progress=progress, keep=keep, evaluate=evaluate)
     rls = [None] * len(seeds) if rl_results is None else list(rl_results)
-    trainers = [_trainer(task_name, method, config, s, rl) for s, rl in zip(seeds, rls)]
+    trainers, missing = [], []
+    for k, (s, rl) in enumerate(zip(seeds, rls)):
+        try:
+            trainers.append(_trainer(task_name, method, config, s, rl))
+        except methods.NoDemonstrations as e:  # the other seeds go on; this one is reported at the end
+            missing.append((k, e))
+    if missing:
+        for k, _ in missing:
+            opened[k][0].close()
+        keep_k = [k for k in range(len(seeds)) if k not in {j for j, _ in missing}]
+        if keep_k:
+            train_seeds(task_name, method, config, [seeds[k] for k in keep_k], [out_dirs[k] for k in keep_k],
+                        resume=True, progress=progress, keep=keep, stop_after=stop_after, evaluate=evaluate,
+                        rl_results=[rls[k] for k in keep_k])
+        raise methods.NoDemonstrations("; ".join(str(e) for _, e in missing)
+                                       + (f" (seeds {[seeds[k] for k in keep_k]} were trained)" if keep_k else ""))
     if len(seeds) == 1 or not all(seed_batchable(t) for t in trainers):
         for ckpt, _ in opened:
             ckpt.close()

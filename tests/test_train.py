@@ -242,3 +242,20 @@ def test_train_seeds_batched_equal_separate_runs_and_resume(full, tmp_path):
         train.train_seeds(TASK, "rl", tiny_config(), [0, 1], odd, progress=False, resume=True)
     with pytest.raises(ValueError, match="one out_dir per seed"):
         train.train_seeds(TASK, "rl", tiny_config(), [0, 1], dirs[:1])
+
+
+def test_train_seeds_without_demonstrations_for_one_seed(full, tmp_path, monkeypatch):
+    """A seed that cannot start (no demonstrations) is named; the others are trained."""
+    real = train._trainer
+
+    def trainer(task_name, method, config, seed, rl_result):
+        if seed == 1:
+            raise methods.NoDemonstrations(f"{task_name}: none of seed 1's rollouts succeeded")
+        return real(task_name, method, config, seed, rl_result)
+
+    monkeypatch.setattr(train, "_trainer", trainer)
+    dirs = [str(tmp_path / f"seed{s}") for s in (0, 1)]
+    with pytest.raises(methods.NoDemonstrations, match=r"seed 1's rollouts.*seeds \[0\] were trained"):
+        train.train_seeds(TASK, "rl", tiny_config(), [0, 1], dirs, progress=False)
+    assert read(os.path.join(dirs[0], "eval.json")) == read(str(full[0] / "eval.json"))
+    assert not os.path.exists(os.path.join(dirs[1], "eval.json"))
