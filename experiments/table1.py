@@ -274,7 +274,8 @@ class JobsFailed(RuntimeError):
         self.results, self.failed = results, failed
 
 
-def write_outputs(all_results, out_dir, seeds, wall, jobs=1, echo=True, timeline=None, partial=False):
+def write_outputs(all_results, out_dir, seeds, wall, jobs=1, echo=True, timeline=None, partial=False, plot=None):
+    """table1.md, table1.json and the Figure 3 plots of ``plot`` (a set of task names; None: every task)."""
     os.makedirs(out_dir, exist_ok=True)
     cols = _columns({m for _, results, _ in all_results.values() for m in results if results[m]})
     rows = _header(cols)
@@ -288,7 +289,8 @@ def write_outputs(all_results, out_dir, seeds, wall, jobs=1, echo=True, timeline
             summary[task_name][m] = {"mean": float(np.mean(per_seed)), "std": float(np.std(per_seed)),
                                      "per_seed": per_seed, "seeds": [r.get("seed") for r in results[m]]}
         rows.append(f"| {task_name} | " + " | ".join(_cells(task_name, cols, summary[task_name].get)) + " |")
-        plot_figure3(task_name, config, results, os.path.join(out_dir, f"figure3_{task_name}.png"))
+        if plot is None or task_name in plot:
+            plot_figure3(task_name, config, results, os.path.join(out_dir, f"figure3_{task_name}.png"))
     text = [
         "# Table 1: success over each task's test sweep",
         "",
@@ -376,8 +378,14 @@ def main(tasks=None, seeds=3, out_dir="docs/results", methods=None, quick=False,
     t0 = time.perf_counter()
     if jobs > 1:  # the outputs are rewritten after every finished job
         timeline = []
-        def write(r, final=False):
-            write_outputs(r, out_dir, seeds, time.perf_counter() - t0, jobs, final, timeline, partial=not final)
+        plotted = {}
+
+        def write(r, final=False):  # only the figures of tasks with new results are drawn again
+            done = {t: sum(len(v) for v in results.values()) for t, (_, results, _) in r.items()}
+            changed = {t for t in done if done[t] != plotted.get(t)}
+            plotted.update(done)
+            write_outputs(r, out_dir, seeds, time.perf_counter() - t0, jobs, final, timeline, partial=not final,
+                          plot=changed)
 
         try:
             all_results = run_parallel(tasks, seeds, methods, runs_dir, jobs, quick, backend=backend, on_update=write,

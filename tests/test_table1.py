@@ -42,6 +42,7 @@ def test_parallel_jobs_match_the_sequential_run_and_name_failed_jobs(tmp_path):
     rl, s3g = sorted(p["jobs_timeline"], key=lambda j: j["done_s"])
     assert rl["method"] == "rl" and s3g["queued_s"] >= rl["done_s"] - 1e-6
     assert "2 jobs at a time" in open(os.path.join(par, "out", "table1.md")).read()
+    assert os.path.getsize(os.path.join(par, "out", "figure3_reacher_mass.png")) > 0
 
 
 def test_bad_jobs_value():
