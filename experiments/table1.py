@@ -105,25 +105,31 @@ def _train_rl(task_name, config, seeds, bases, progress):
     return train.train_seeds(task_name, "rl", config, seeds, dirs, resume=True, progress=progress)
 
 
+def _eval_path(base, m):
+    return os.path.join(base, m, "eval.json")
+
+
+def _read_eval(base, m, seed):
+    """The eval.json of method ``m`` in a seed's run directory ``base``, with its seed."""
+    with open(_eval_path(base, m)) as f:
+        return {**json.load(f), "seed": seed}
+
+
+def _method_of(m):
+    return VARIANTS[m][0] if m in VARIANTS else m
+
+
 def _train_method(task_name, m, config, seeds, bases, rls, progress):
     """Train (or resume) method ``m`` of ``seeds`` on top of their RL runs ``rls``; their eval dicts."""
     if m != "rl":
-        method, cfg = (VARIANTS[m][0], VARIANTS[m][1](config)) if m in VARIANTS else (m, config)
+        method, cfg = _method_of(m), (VARIANTS[m][1](config) if m in VARIANTS else config)
         dirs = [os.path.join(b, m) for b in bases]
         if len(seeds) == 1:
             train.train(task_name, method, cfg, seeds[0], dirs[0], resume=True, progress=progress,
                         rl_result=rls[0])
         else:
             train.train_seeds(task_name, method, cfg, seeds, dirs, resume=True, progress=progress, rl_results=rls)
-    out = []
-    for seed, base in zip(seeds, bases):
-        with open(os.path.join(base, m, "eval.json")) as f:
-            out.append({**json.load(f), "seed": seed})
-    return out
-
-
-def _method_of(m):
-    return VARIANTS[m][0] if m in VARIANTS else m
+    return [_read_eval(base, m, seed) for seed, base in zip(seeds, bases)]
 
 
 def run_task(task_name, seeds, methods, runs_dir, quick=False, progress=True, backend=None, batch_seeds=False):
@@ -238,10 +244,8 @@ def run_parallel(tasks, seeds, methods, runs_dir, jobs, quick=False, progress=Tr
                     failed.append(f"{name(t, group, m)}: {type(e).__name__}: {e}")
                     # seeds of a batched job that did finish (the others had no demonstrations, say)
                     for s in group if len(group) > 1 else ():
-                        path = os.path.join(_seed_dir(runs_dir, t, s), m, "eval.json")
-                        if os.path.exists(path):
-                            with open(path) as f:
-                                evals[t, s, m] = {**json.load(f), "seed": s}
+                        if os.path.exists(_eval_path(_seed_dir(runs_dir, t, s), m)):
+                            evals[t, s, m] = _read_eval(_seed_dir(runs_dir, t, s), m, s)
                     continue
                 for s, ev in zip(group, evs):
                     evals[t, s, m] = ev
@@ -415,10 +419,8 @@ def collect(runs_dir, out_dir, tasks=None):
             if not sd.startswith("seed"):
                 continue
             for m in _columns(set(VARIANTS)):
-                f = os.path.join(tdir, sd, m, "eval.json")
-                if os.path.exists(f):
-                    with open(f) as fh:
-                        results.setdefault(m, []).append({**json.load(fh), "seed": int(sd[4:])})
+                if os.path.exists(_eval_path(os.path.join(tdir, sd), m)):
+                    results.setdefault(m, []).append(_read_eval(os.path.join(tdir, sd), m, int(sd[4:])))
                     seeds_seen.add(int(sd[4:]))
         if results:
             all_results[task_name] = (experiments.get(task_name), results, {})

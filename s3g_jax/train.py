@@ -42,6 +42,7 @@ import jax
 import numpy as np
 
 from s3g_jax import evaluate as evaluate_lib
+from s3g_jax import parallel
 from s3g_jax.algo import mdgps, methods
 
 
@@ -573,8 +574,7 @@ def _start_state(trainer, ckpt, metrics_path, resume):
 
 
 def _samples_per_iteration(trainer, method) -> int:
-    inner = trainer.algo.algo if hasattr(trainer.algo, "algo") else trainer.algo
-    return inner.M * trainer.config.part(method).num_samples
+    return parallel.policy_algo(trainer.algo).M * trainer.config.part(method).num_samples
 
 
 def _check_finite(run: dict, i: int, host: dict) -> None:
@@ -688,14 +688,6 @@ def train(task_name: str, method: str, config=None, seed: int = 0, out_dir: Opti
     return _finish(trainer, method, config, seed, out_dir, state, history, start, end, ran, evaluate)
 
 
-def seed_batchable(trainer: methods.Trainer) -> bool:
-    """Whether ``trainer``'s compiled iteration serves every seed of its method: true unless its
-    optimiser closes over seed-specific data (the vision task's S3G and regression read the
-    frozen conv features of their own seed's RL network)."""
-    inner = trainer.algo.algo if hasattr(trainer.algo, "algo") else trainer.algo
-    return inner.context_fn is None
-
-
 def train_seeds(task_name: str, method: str, config=None, seeds=(0, 1, 2), out_dirs=None,
                 resume: bool = False, progress: bool = True, keep: int = 3, stop_after: Optional[int] = None,
                 evaluate: bool = True, rl_results=None, overwrite: bool = False) -> list:
@@ -709,16 +701,14 @@ def train_seeds(task_name: str, method: str, config=None, seeds=(0, 1, 2), out_d
     values agree with S separate runs up to float32 rounding (batched reductions may add in
     another order), so long runs are statistically, not bitwise, the same.
 
-    Where the iteration closes over seed-specific data (``seed_batchable`` is false: the vision
-    task's S3G and regression), the seeds are trained one after the other by ``train``.
+    Where the iteration closes over seed-specific data (``methods.seed_batchable`` is false: the
+    vision task's S3G and regression), the seeds are trained one after the other by ``train``.
     rl_results: the seeds' RL runs (default: trained, batched, in ``out_dirs[i]/rl``).
     Resuming needs every seed's newest checkpoint at the same iteration. A seed whose RL policy
     left no demonstrations (``methods.NoDemonstrations``) does not stop the others: they are
     trained, then the error names it.
     Returns the seeds' ``RunResult``s.
     """
-    from s3g_jax import parallel
-
     config = _check_train_args(task_name, method, config, stop_after)
     seeds = [int(s) for s in seeds]
     if not seeds:
@@ -735,34 +725,42 @@ def train_seeds(task_name: str, method: str, config=None, seeds=(0, 1, 2), out_d
         rl_results = train_seeds(task_name, "rl", config, seeds, [rl_dir for _, rl_dir in opened], resume=resume,
                                  progress=progress, keep=keep, evaluate=evaluate)
     rls = [None] * len(seeds) if rl_results is None else list(rl_results)
-    trainers, missing = [], []
-    for k, (s, rl) in enumerate(zip(seeds, rls)):
-        try:
-            trainers.append(_trainer(task_name, method, config, s, rl))
-        except methods.NoDemonstrations as e:  # the other seeds go on; this one is reported at the end
-            missing.append((k, e))
-    if missing:
-        for k, _ in missing:
-            opened[k][0].close()
-        keep_k = [k for k in range(len(seeds)) if k not in {j for j, _ in missing}]
-        if keep_k:
-            train_seeds(task_name, method, config, [seeds[k] for k in keep_k], [out_dirs[k] for k in keep_k],
-                        resume=True, progress=progress, keep=keep, stop_after=stop_after, evaluate=evaluate,
-                        rl_results=[rls[k] for k in keep_k])
-        raise methods.NoDemonstrations("; ".join(str(e) for _, e in missing)
-                                       + (f" (seeds {[seeds[k] for k in keep_k]} were trained)" if keep_k else ""))
-    if len(seeds) == 1 or not all(seed_batchable(t) for t in trainers):
-        for ckpt, _ in opened:
-            ckpt.close()
-        return [train(task_name, method, config, s, d, resume=True, progress=progress, keep=keep,
-                      stop_after=stop_after, evaluate=evaluate, rl_result=rl)
-                for s, d, rl in zip(seeds, out_dirs, rls)]
 
+    def alone(k):  # seed k by ``train``
+        return train(task_name, method, config, seeds[k], out_dirs[k], resume=True, progress=progress, keep=keep,
+                     stop_after=stop_after, evaluate=evaluate, rl_result=rls[k])
+
+    # Batched: each seed's trainer is built here; one by one: each seed is trained here.
+    batched = len(seeds) > 1 and methods.seed_batchable(task_name, method)
+    built, missing = {}, []
+    for k, s in enumerate(seeds):
+        try:
+            built[k] = _trainer(task_name, method, config, s, rls[k]) if batched else alone(k)
+        except methods.NoDemonstrations as e:  # the other seeds go on; this one is reported at the end
+            missing.append(e)
+    ks = sorted(built)
+    if not batched:
+        trained = [built[k] for k in ks]
+    elif len(ks) > 1:
+        trained = _train_batched(task_name, method, config, [seeds[k] for k in ks], [out_dirs[k] for k in ks],
+                                 [built[k] for k in ks], [opened[k][0] for k in ks], resume, progress,
+                                 stop_after, evaluate)
+    else:
+        trained = [alone(k) for k in ks]
+    if missing:
+        raise methods.NoDemonstrations("; ".join(map(str, missing))
+                                       + (f" (seeds {[seeds[k] for k in ks]} were trained)" if ks else ""))
+    return trained
+
+
+def _train_batched(task_name, method, config, seeds, out_dirs, trainers, ckpts, resume, progress, stop_after,
+                   evaluate) -> list:
+    """The loop of ``train_seeds`` over S >= 2 seeds whose ``trainers`` share one iteration."""
     paths = [os.path.join(d, "metrics.jsonl") for d in out_dirs]
     starts, states, histories = zip(*[_start_state(t, ckpt, p, resume)
-                                      for t, (ckpt, _), p in zip(trainers, opened, paths)])
+                                      for t, ckpt, p in zip(trainers, ckpts, paths)])
     if len(set(starts)) > 1:
-        for ckpt, _ in opened:
+        for ckpt in ckpts:
             ckpt.close()
         raise CheckpointError(
             f"cannot resume seeds {seeds} of {task_name}/{method} together: their newest checkpoints are after "
@@ -775,7 +773,7 @@ def train_seeds(task_name: str, method: str, config=None, seeds=(0, 1, 2), out_d
     runs = [{"label": f"{task_name}/{method} seed {s}", "method": method, "iterations": t.iterations,
              "ckpt": ckpt, "metrics_path": p, "history": h, "writer": None,
              "per_iter": _samples_per_iteration(t, method)}
-            for s, t, (ckpt, _), p, h in zip(seeds, trainers, opened, paths, histories)]
+            for s, t, ckpt, p, h in zip(seeds, trainers, ckpts, paths, histories)]
     end = trainers[0].iterations if stop_after is None else min(trainers[0].iterations, stop_after)
     ran = 0
     try:
@@ -795,7 +793,7 @@ def train_seeds(task_name: str, method: str, config=None, seeds=(0, 1, 2), out_d
             bar.update(i, {**rows[0], "success_train": float(np.mean([r["success_train"] for r in rows]))})
             ran += 1
     finally:
-        for ckpt, _ in opened:
+        for ckpt in ckpts:
             ckpt.close()
     return [_finish(t, method, config, s, d, mdgps.commit(parallel.select_seed(state, k)), run["history"], start,
                     end, ran, evaluate)
