@@ -176,8 +176,10 @@ def em_step(gmm: GMM, points: Array, weights: Optional[Array] = None) -> tuple[G
     wn = resp / jnp.maximum(cluster_w, tiny)[None, :]
     wn = jnp.where(small[None, :], (w / total)[:, None], wn)  # [P, K], columns sum to 1
     mu = wn.T @ points  # [K, D]
-    diff = points[None, :, :] - mu[:, None, :]  # [K, P, D]
-    sigma = jnp.einsum("knd,kne->kde", wn.T[:, :, None] * diff, diff)
+    # sum_n wn_nk d_nk d_nk^T as A_k^T A_k with A_k = sqrt(wn_k) d_k: one operand for both sides of
+    # the product (about half the time of the two-operand form on a CPU; wn >= 0).
+    scaled = jnp.sqrt(wn.T)[:, :, None] * (points[None, :, :] - mu[:, None, :])  # [K, P, D]
+    sigma = jnp.einsum("knd,kne->kde", scaled, scaled)
     sigma = _regularize(sigma, EM_RIDGE)
     logmass = jnp.log(jnp.maximum(mass, tiny))
     return GMM(mu, sigma, logmass), ll
