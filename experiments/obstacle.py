@@ -6,10 +6,12 @@ from s3g_jax.algo.s3g import IOCConfig
 
 from experiments.base import ExperimentConfig, RegressionConfig
 
-# ref 2.1, mjc_pointmass_wall_example. 25 iterations x 10 samples = 250 (Table 2).
+# ref 2.1, mjc_pointmass_wall_example. 25 iterations x 10 samples = 250 (Table 2). Entropy weight 1.0,
+# not the original's max_ent_traj 10.0: with 10 the mean of the final controller fails its labeled
+# MDP in a third of the seeds (docs/fidelity.md).
 RL = MDGPSConfig(
     mode="traj_opt", iterations=25, num_samples=10, kl_step=2.0, min_step_mult=0.01, max_step_mult=4.0,
-    entropy_weight=10.0, init="pd", init_var=1.0, init_pos_gains=1.0, init_vel_gains_mult=0.0,
+    entropy_weight=1.0, init="pd", init_var=1.0, init_pos_gains=1.0, init_vel_gains_mult=0.0,
     dyn_max_clusters=5, dyn_min_samples_per_cluster=20, dyn_max_samples=20, dyn_regularization=1e-6,
     smooth_noise=False)  # ref 2.1: smooth_noise False
 

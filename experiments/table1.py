@@ -431,13 +431,14 @@ def collect(runs_dir, out_dir, tasks=None):
 
 def merge(paths, out_dir):
     """Join the table1.json files of separate runs (e.g. one task per machine call) into one table."""
-    summary, seeds, wall, machine = {}, None, 0.0, None
+    summary, seeds, walls, machine = {}, None, [], None
     for p in paths:
         with open(p) as f:
             d = json.load(f)
         summary.update(d["summary"])
         seeds, machine = d["seeds"], d["machine"]
-        wall += d["wall_seconds"]
+        walls.append(d.get("wall_seconds"))  # None for a table built by --collect
+    wall = None if None in walls else float(sum(walls))
     cols = _columns({m for t in summary.values() for m in t})
     rows = _header(cols)
     for task_name in experiments.TASKS:
@@ -448,7 +449,8 @@ def merge(paths, out_dir):
             f"Mean ± standard deviation over {len(seeds)} training seeds ({', '.join(map(str, seeds))}); each "
             "policy's mean evaluated in every MDP of the test sweep (a superset of the labeled and unlabeled MDPs, "
             "paper 5.2); sample budgets as the paper's Table 2. The paper's numbers are beside ours.", "", *rows, "",
-            f"Wall time of the runs: {wall / 60:.1f} min on {machine}."]
+            f"Wall time of the runs: {wall / 60:.1f} min on {machine}." if wall is not None else
+            "Wall time of the runs: not known (a merged table was collected from finished runs)."]
     os.makedirs(out_dir, exist_ok=True)
     with open(os.path.join(out_dir, "table1.md"), "w") as f:
         f.write("\n".join(text) + "\n")

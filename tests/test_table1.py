@@ -101,3 +101,28 @@ def test_batched_seeds_table(tmp_path):
     # the S3G runs record the RL runs they started from
     with open(os.path.join(runs, "reacher_mass", "seed1", "s3g", "config.json")) as f:
         assert json.load(f)["rl_dir"] == os.path.join("..", "rl")
+
+
+def test_merge_joins_tables_and_keeps_a_collected_tables_unknown_wall_time(tmp_path):
+    row = lambda *per_seed: {"mean": sum(per_seed) / len(per_seed), "std": 0.0, "per_seed": list(per_seed)}
+    a = {"seeds": [0, 1], "summary": {"obstacle": {"rl": row(50.0, 50.0)}, "reacher_mass": {"rl": row(80.0, 90.0)}},
+         "wall_seconds": 120.0, "machine": "m"}
+    b = {"seeds": [0, 1], "summary": {"obstacle": {"rl": row(100.0, 100.0)}}, "wall_seconds": 60.0, "machine": "m"}
+    paths = []
+    for name, d in (("a", a), ("b", b)):
+        paths.append(str(tmp_path / f"{name}.json"))
+        with open(paths[-1], "w") as f:
+            json.dump(d, f)
+    table1.merge(paths, str(tmp_path / "out"))
+    merged = json.load(open(tmp_path / "out" / "table1.json"))
+    assert merged["summary"]["obstacle"]["rl"]["per_seed"] == [100.0, 100.0]  # the later file's row wins
+    assert merged["summary"]["reacher_mass"]["rl"]["mean"] == 85.0
+    assert merged["wall_seconds"] == 180.0
+    text = open(tmp_path / "out" / "table1.md").read()
+    assert "| obstacle | 100 ± 0% | 65% |" in text and "3.0 min on m" in text
+    a["wall_seconds"] = None  # a table built by --collect has no wall time
+    with open(paths[0], "w") as f:
+        json.dump(a, f)
+    table1.merge(paths, str(tmp_path / "out2"))
+    assert json.load(open(tmp_path / "out2" / "table1.json"))["wall_seconds"] is None
+    assert "not known" in open(tmp_path / "out2" / "table1.md").read()
