@@ -234,7 +234,7 @@ def run_case(case: Case, args, log) -> Dict[str, Any]:
     add("dynamics", jt, nt)
 
     # -- quadratize the true cost
-    quad_fn = jax.jit(lambda traj: algo.quadratize(traj, None, algo.context(traj)))
+    quad_fn = jax.jit(lambda traj: algo.quadratize(traj, None, algo.context(traj, None)))
     traj_new = Trajectories(new.x, new.u, new.obs, None)
     jt = tj(quad_fn, traj_new)
     quad = jt["out"][0]

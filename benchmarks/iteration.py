@@ -119,7 +119,7 @@ def mdgps_stages(algo: mdgps.MDGPS, pstate: mdgps.MDGPSState, cost_params, prev_
                                      traj.x, traj.u, prior, repeats=repeats))
 
     def cost_model(traj, cp, pcp):
-        ctx = algo.context(traj)
+        ctx = algo.context(traj, pstate.policy)
         return algo.quadratize(traj, cp, ctx)[0], algo.quadratize(traj, pcp, ctx)[0]
 
     quad, _ = rec("cost_model", stage(cost_model, traj, cost_params, prev_cost_params, repeats=repeats))
@@ -152,7 +152,7 @@ def build_s3g(task_name: str, conf, algo_rl: mdgps.MDGPS, rl_state: mdgps.MDGPSS
     cfg = dataclasses.replace(conf.part("s3g"), policy_seed=seed)
     trainer = methods.Trainer("rl", task, conf, seed, algo_rl, algo_rl.config.iterations, algo_rl.init)
     rl_result = methods.RunResult("rl", task, seed, trainer, rl_state, [])
-    context_fn = methods._vision_context(task, rl_result)
+    context_fn = methods.vision_context(task, algo_rl.module)
     # demos sampled with the native backend (same physics, compiles in about a second)
     rl_native = mdgps.MDGPS(task, task.labeled(), dataclasses.replace(algo_rl.config, backend="native"))
     make = jax.jit(lambda st, k: s3g_lib.make_demos(task, rl_native, st, k, conf.num_demos, context_fn)[0])

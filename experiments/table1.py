@@ -183,8 +183,7 @@ def run_parallel(tasks, seeds, methods, runs_dir, jobs, quick=False, progress=Tr
     run is done (they load it from its run directory). Each job is exactly the sequential
     run's training of that method and seed, so the results are the same (up to the float32
     reductions of a different machine load: none on one CPU). With ``batch_seeds`` a job is
-    (task, method) with all seeds in one compiled program (``train.train_seeds``; where a
-    method's seeds cannot share one, ``methods.seed_batchable``, one job per seed): a third of
+    (task, method) with all seeds in one compiled program (``train.train_seeds``): a third of
     the compilations and processes for three seeds, the numbers of the batched run. The
     workers share the persistent compilation cache; on a GPU they allocate memory as they
     need it (``XLA_PYTHON_CLIENT_PREALLOCATE=false``) instead of 75 % of the card each, and the
@@ -200,7 +199,6 @@ def run_parallel(tasks, seeds, methods, runs_dir, jobs, quick=False, progress=Tr
     import concurrent.futures as cf
     import multiprocessing
 
-    from s3g_jax.algo import methods as methods_lib
 
     os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
     # The native backend's thread pools: each worker its share of the cores.
@@ -255,11 +253,7 @@ def run_parallel(tasks, seeds, methods, runs_dir, jobs, quick=False, progress=Tr
                 if m == "rl":
                     for m2 in sorted((x for x in methods if x != "rl"),
                                      key=lambda x: _ORDER.index(x) if x in _ORDER else len(_ORDER)):
-                        if len(group) == 1 or methods_lib.seed_batchable(t, _method_of(m2)):
-                            submit(t, group, m2)
-                        else:
-                            for s in group:
-                                submit(t, (s,), m2)
+                        submit(t, group, m2)
                 if on_update is not None:
                     on_update(collected())
     finally:

@@ -701,8 +701,8 @@ def train_seeds(task_name: str, method: str, config=None, seeds=(0, 1, 2), out_d
     values agree with S separate runs up to float32 rounding (batched reductions may add in
     another order), so long runs are statistically, not bitwise, the same.
 
-    Where the iteration closes over seed-specific data (``methods.seed_batchable`` is false: the
-    vision task's S3G and regression), the seeds are trained one after the other by ``train``.
+    Every method batches: what differs between seeds (the vision reward's frozen RL features
+    included, read from the seed's own frozen policy trunk) lives in the stacked states.
     rl_results: the seeds' RL runs (default: trained, batched, in ``out_dirs[i]/rl``).
     Resuming needs every seed's newest checkpoint at the same iteration. A seed whose RL policy
     left no demonstrations (``methods.NoDemonstrations``) does not stop the others: they are
@@ -730,16 +730,15 @@ def train_seeds(task_name: str, method: str, config=None, seeds=(0, 1, 2), out_d
         return train(task_name, method, config, seeds[k], out_dirs[k], resume=True, progress=progress, keep=keep,
                      stop_after=stop_after, evaluate=evaluate, rl_result=rls[k])
 
-    # Batched: each seed's trainer is built here; one by one: each seed is trained here.
-    batched = len(seeds) > 1 and methods.seed_batchable(task_name, method)
+    # Each seed's trainer is built here (a single seed is trained by ``train``).
     built, missing = {}, []
     for k, s in enumerate(seeds):
         try:
-            built[k] = _trainer(task_name, method, config, s, rls[k]) if batched else alone(k)
+            built[k] = _trainer(task_name, method, config, s, rls[k]) if len(seeds) > 1 else alone(k)
         except methods.NoDemonstrations as e:  # the other seeds go on; this one is reported at the end
             missing.append(e)
     ks = sorted(built)
-    if not batched:
+    if len(seeds) == 1:
         trained = [built[k] for k in ks]
     elif len(ks) > 1:
         trained = _train_batched(task_name, method, config, [seeds[k] for k in ks], [out_dirs[k] for k in ks],

@@ -112,7 +112,7 @@ def steps(run):
     def append(state, traj):
         props = s3g.sampling_proposals(pol, state.policy, traj)
         idx = state.num_proposals + jnp.arange(M)
-        obs = s3g.trajectory_reward_obs(algo.task, traj.x, pol.context(traj))
+        obs = s3g.trajectory_reward_obs(algo.task, traj.x, pol.context(traj, state.policy.policy))
         flat = lambda a: a.reshape((-1,) + a.shape[2:])
         return state._replace(
             samples=ioc.append(state.samples, flat(obs), flat(traj.u), flat(traj.x)),

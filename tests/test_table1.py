@@ -65,19 +65,17 @@ class _RecordingExecutor:
         return fut
 
 
-def test_batched_jobs_group_the_seeds_where_the_iteration_allows(tmp_path):
+def test_batched_jobs_group_the_seeds(tmp_path):
     ex = _RecordingExecutor()
     out = table1.run_parallel(["reacher_vision", "obstacle"], [0, 1, 2], ("rl", "s3g", "regression", "oracle"),
                               str(tmp_path), 2, executor=ex, batch_seeds=True)
     jobs = set(ex.jobs)
     assert len(jobs) == len(ex.jobs)
-    assert {j for j in jobs if j[0] == "obstacle"} == {("obstacle", (0, 1, 2), m)
-                                                        for m in ("rl", "s3g", "regression", "oracle")}
-    # the vision task's S3G and regression read their own seed's RL features: one job per seed
-    assert {j for j in jobs if j[0] == "reacher_vision"} == (
-        {("reacher_vision", (0, 1, 2), m) for m in ("rl", "oracle")}
-        | {("reacher_vision", (s,), m) for s in (0, 1, 2) for m in ("s3g", "regression")})
-    assert ex.jobs.index(("reacher_vision", (0, 1, 2), "rl")) < ex.jobs.index(("reacher_vision", (1,), "s3g"))
+    # every method's seeds in one job, the vision task's S3G and regression too (their reward reads
+    # the RL features from each seed's own frozen policy trunk, part of the batched state)
+    for t in ("obstacle", "reacher_vision"):
+        assert {j for j in jobs if j[0] == t} == {(t, (0, 1, 2), m) for m in ("rl", "s3g", "regression", "oracle")}
+    assert ex.jobs.index(("reacher_vision", (0, 1, 2), "rl")) < ex.jobs.index(("reacher_vision", (0, 1, 2), "s3g"))
     assert [r["seed"] for r in out["reacher_vision"][1]["s3g"]] == [0, 1, 2]
     # without batching, one job per seed as before
     ex = _RecordingExecutor()

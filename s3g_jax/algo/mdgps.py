@@ -180,12 +180,15 @@ class MDGPS:
       cost: the cost the optimiser minimises, ``cost(x, u, t, cost_params, context)``.
       labeled: whether the sampled MDPs are labeled (then samples carry the true cost;
         the algorithm itself only ever uses ``cost``).
-      context_fn: optional ``(trajectories) -> [M, ...]`` per-condition context for the
-        cost (e.g. image features); default: an empty array per condition.
+      context_fn: optional ``(trajectories, policy) -> [M, ...]`` per-condition context for
+        the cost, given the state's network parameters (``MDGPSState.policy``; the vision
+        reward reads the frozen conv features of the policy's trunk); default: an empty array
+        per condition. It reads everything seed-specific from its arguments, so the seeds of
+        a run can share one compiled iteration.
     """
 
     def __init__(self, task: Task, params, config: MDGPSConfig, cost: Optional[CostFn] = None,
-                 labeled: bool = True, context_fn: Optional[Callable[[Trajectories], Array]] = None):
+                 labeled: bool = True, context_fn: Optional[Callable[[Trajectories, Any], Array]] = None):
         self.task = task
         self.config = config.validate()
         task.check_params(params)
@@ -283,10 +286,11 @@ class MDGPS:
                               backend=c.backend)
         return state._replace(key=key), traj
 
-    def context(self, traj: Trajectories) -> Array:
+    def context(self, traj: Trajectories, policy) -> Array:
+        """The cost's per-condition context [M, ...] of ``traj`` under the network ``policy``."""
         if self.context_fn is None:
             return jnp.zeros((self.M, 0), jnp.float32)
-        return self.context_fn(traj)
+        return self.context_fn(traj, policy)
 
     def quadratize(self, traj: Trajectories, cost_params, context) -> Tuple[QuadraticCost, Array]:
         """Per-condition quadratic cost model and per-sample costs [M, N, T]."""
@@ -419,7 +423,7 @@ class MDGPS:
         dynamics = jax.vmap(lambda x, u, p: dyn_lib.fit(x, u, p, c.dyn_regularization))(traj.x, traj.u, dyn_prior)
 
         # 4. cost model; the previous cost on the current samples for the step-size rule
-        context = self.context(traj)
+        context = self.context(traj, policy)
         quad, sample_costs = self.quadratize(traj, cost_params, context)
         quad_prevcost, _ = self.quadratize(traj, prev_cost_params, context)
 

@@ -95,17 +95,21 @@ def _part(config, method: str, seed: int) -> mdgps.MDGPSConfig:
     return dataclasses.replace(config.part(method), policy_seed=seed)
 
 
-def _vision_context(task, rl_result: "RunResult"):
-    """Per-condition context of the vision task's learned reward: the RL policy's frozen
-    conv features of each MDP's t = 0 image."""
+def vision_context(task, module):
+    """Per-condition context of a vision task's learned reward, ``(trajectories, policy) -> [M, F]``:
+    the conv features of each MDP's t = 0 image under the trunk of the network ``policy``
+    (a ``module`` network's parameters). None for a task without images.
+
+    The S3G and regression policies start from the RL network with the trunk frozen, so their
+    own trunk IS the RL policy's (bit for bit): reading it from the state rather than closing over
+    the RL run keeps the iteration free of seed-specific constants (the seeds share one program).
+    """
     if task.image_shape is None:
         return None
-    algo_rl = rl_result.trainer.algo
-    feats = networks.make_features_fn(algo_rl.module)
-    params = rl_result.trainer.policy_state(rl_result.state).policy
+    feats = networks.make_features_fn(module)
 
-    def context_fn(traj):
-        return jax.vmap(lambda img: feats(params, img))(traj.obs["image"][:, 0])
+    def context_fn(traj, policy):
+        return jax.vmap(lambda img: feats(policy, img))(traj.obs["image"][:, 0])
 
     return context_fn
 
@@ -153,7 +157,7 @@ def build(task_name: str, method: str, config=None, seed: int = 0, rl_result: Op
     rl_result = rl_result or run(task_name, "rl", config, seed, progress=progress)
     algo_rl = rl_result.trainer.algo
     rl_state = rl_result.trainer.policy_state(rl_result.state)
-    context_fn = _vision_context(task, rl_result)
+    context_fn = vision_context(task, algo_rl.module)
     key = jax.random.PRNGKey(seed + 1000)
     k_demo, k_reg = jax.random.split(key)
     demos, demo_traj = s3g_lib.make_demos(task, algo_rl, rl_state, k_demo, config.num_demos, context_fn)
@@ -177,14 +181,6 @@ def build(task_name: str, method: str, config=None, seed: int = 0, rl_result: Op
     return Trainer(method, task, config, seed, algo, cfg.iterations, algo.init, rl_result)
 
 
-def seed_batchable(task_name: str, method: str) -> bool:
-    """Whether the seeds of ``method`` on ``task_name`` can share one compiled iteration (a
-    ``jax.vmap`` over seeds, ``train.train_seeds``): yes, but for S3G and regression on a vision
-    task, whose learned reward reads the frozen conv features of the seed's own RL network."""
-    _check_method(method)
-    return method in ("rl", "oracle") or envs.make(task_name).image_shape is None
-
-
 def _cost_module(task, config):
     return cost_net.CostNet(wu=(config.ioc.wu,) * task.dU, hidden=tuple(config.ioc.hidden),
                             feature_dim=config.ioc.feature_dim)
@@ -203,7 +199,7 @@ def fit_regression_cost(task, config, algo_rl, rl_state, demo_traj, context_fn, 
     xs = jnp.concatenate([demo_traj.x, init_traj.x], axis=1)
     us = jnp.concatenate([demo_traj.u, init_traj.u], axis=1)
     labels = jnp.concatenate([demo_traj.cost, init_traj.cost], axis=1) * rc.label_scale
-    context = jnp.zeros((algo_rl.M, 0)) if context_fn is None else context_fn(demo_traj)
+    context = jnp.zeros((algo_rl.M, 0)) if context_fn is None else context_fn(demo_traj, rl_state.policy)
     obs = s3g_lib.trajectory_reward_obs(task, xs, context)
     flat = lambda a: a.reshape((-1,) + a.shape[2:])
     module = _cost_module(task, config)

@@ -156,7 +156,7 @@ def make_demos(task: Task, algo_rl: mdgps.MDGPS, state_rl: mdgps.MDGPSState, key
         proposals = algo_rl.linearize(state_rl.policy, state_rl.policy_var, traj)
     else:
         proposals = state_rl.traj
-    context = jnp.zeros((algo_rl.M, 0)) if context_fn is None else context_fn(traj)
+    context = jnp.zeros((algo_rl.M, 0)) if context_fn is None else context_fn(traj, state_rl.policy)
     ok = jax.vmap(jax.vmap(task.success))(traj.x)  # [Ml, Nd]
     obs = trajectory_reward_obs(task, traj.x, context)
     flat = lambda a: a.reshape((-1,) + a.shape[2:])
@@ -174,7 +174,8 @@ class S3G:
       ioc_config: the reward update.
       demos: D_piRL (``make_demos``).
       params: the unlabeled MDPs (default ``task.unlabeled()``).
-      context_fn: per-condition context of the learned reward (vision: frozen image features).
+      context_fn: per-condition context of the learned reward, ``(trajectories, policy) -> [M, ...]``
+        (vision: the frozen conv features of the policy's trunk, ``methods.vision_context``).
       policy_init: optional initial policy: an ``MDGPSState`` field override function
         ``(state) -> state`` (e.g. start from the RL controller, as the paper does for the cheetah).
       cost_module: optional pre-built cost network (default ``CostNet``).
@@ -264,7 +265,7 @@ class S3G:
         idx = state.num_proposals + jnp.arange(M)
         proposals = jax.tree.map(lambda buf, new: buf.at[idx].set(new), state.proposals, proposals_now)
         counts = state.proposal_counts.at[idx].set(float(N))
-        context = algo.context(traj)
+        context = algo.context(traj, state.policy.policy)
         obs = trajectory_reward_obs(self.task, traj.x, context)
         flat = lambda a: a.reshape((-1,) + a.shape[2:])
         samples = ioc.append(state.samples, flat(obs), flat(traj.u), flat(traj.x))
