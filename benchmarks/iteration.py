@@ -152,7 +152,7 @@ def build_s3g(task_name: str, conf, algo_rl: mdgps.MDGPS, rl_state: mdgps.MDGPSS
     cfg = dataclasses.replace(conf.part("s3g"), policy_seed=seed)
     trainer = methods.Trainer("rl", task, conf, seed, algo_rl, algo_rl.config.iterations, algo_rl.init)
     rl_result = methods.RunResult("rl", task, seed, trainer, rl_state, [])
-    context_fn = methods.vision_context(task, algo_rl.module)
+    context_fn = methods.vision_context(task, algo_rl)
     # demos sampled with the native backend (same physics, compiles in about a second)
     rl_native = mdgps.MDGPS(task, task.labeled(), dataclasses.replace(algo_rl.config, backend="native"))
     make = jax.jit(lambda st, k: s3g_lib.make_demos(task, rl_native, st, k, conf.num_demos, context_fn)[0])

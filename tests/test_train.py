@@ -259,3 +259,14 @@ def test_train_seeds_without_demonstrations_for_one_seed(full, tmp_path, monkeyp
         train.train_seeds(TASK, "rl", tiny_config(), [0, 1], dirs, progress=False)
     assert read(os.path.join(dirs[0], "eval.json")) == read(str(full[0] / "eval.json"))
     assert not os.path.exists(os.path.join(dirs[1], "eval.json"))
+
+
+def test_trajectory_only_s3g_from_a_trajectory_only_rl_run(tmp_path):
+    """RL and S3G with LG controllers only (``mode="traj_opt"``, as the obstacle and the cheetah
+    run): S3G builds from the RL run (no network, so no image context) and trains."""
+    config = cli.apply_overrides(tiny_config(), ["rl.mode=traj_opt", "s3g.mode=traj_opt"])
+    rl = train.train(TASK, "rl", config, 0, str(tmp_path / "rl"), progress=False, evaluate=False)
+    result = train.train(TASK, "s3g", config, 0, str(tmp_path / "s3g"), progress=False, rl_result=rl)
+    assert result.trainer.algo.algo.context_fn is None
+    assert len(result.history) == 2 and np.isfinite(result.history[-1]["cost"])
+    assert set(read(str(tmp_path / "s3g" / "eval.json"))) == {"labeled", "unlabeled", "test", "test_values"}

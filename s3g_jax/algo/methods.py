@@ -95,18 +95,19 @@ def _part(config, method: str, seed: int) -> mdgps.MDGPSConfig:
     return dataclasses.replace(config.part(method), policy_seed=seed)
 
 
-def vision_context(task, module):
+def vision_context(task, algo_rl: mdgps.MDGPS):
     """Per-condition context of a vision task's learned reward, ``(trajectories, policy) -> [M, F]``:
-    the conv features of each MDP's t = 0 image under the trunk of the network ``policy``
-    (a ``module`` network's parameters). None for a task without images.
+    the conv features of each MDP's t = 0 image under the trunk of the network ``policy`` (the
+    parameters of ``algo_rl``'s network). None for a task without images or a policy without a
+    network (trajectory-only mode).
 
     The S3G and regression policies start from the RL network with the trunk frozen, so their
     own trunk IS the RL policy's (bit for bit): reading it from the state rather than closing over
     the RL run keeps the iteration free of seed-specific constants (the seeds share one program).
     """
-    if task.image_shape is None:
+    if task.image_shape is None or not algo_rl.uses_net:
         return None
-    feats = networks.make_features_fn(module)
+    feats = networks.make_features_fn(algo_rl.module)
 
     def context_fn(traj, policy):
         return jax.vmap(lambda img: feats(policy, img))(traj.obs["image"][:, 0])
@@ -157,7 +158,7 @@ def build(task_name: str, method: str, config=None, seed: int = 0, rl_result: Op
     rl_result = rl_result or run(task_name, "rl", config, seed, progress=progress)
     algo_rl = rl_result.trainer.algo
     rl_state = rl_result.trainer.policy_state(rl_result.state)
-    context_fn = vision_context(task, algo_rl.module)
+    context_fn = vision_context(task, algo_rl)
     key = jax.random.PRNGKey(seed + 1000)
     k_demo, k_reg = jax.random.split(key)
     demos, demo_traj = s3g_lib.make_demos(task, algo_rl, rl_state, k_demo, config.num_demos, context_fn)
