@@ -730,17 +730,20 @@ def train_seeds(task_name: str, method: str, config=None, seeds=(0, 1, 2), out_d
         return train(task_name, method, config, seeds[k], out_dirs[k], resume=True, progress=progress, keep=keep,
                      stop_after=stop_after, evaluate=evaluate, rl_result=rls[k])
 
-    # Each seed's trainer is built here (a single seed is trained by ``train``).
+    if len(seeds) == 1:
+        opened[0][0].close()
+        return [alone(0)]
     built, missing = {}, []
     for k, s in enumerate(seeds):
         try:
-            built[k] = _trainer(task_name, method, config, s, rls[k]) if len(seeds) > 1 else alone(k)
+            built[k] = _trainer(task_name, method, config, s, rls[k])
         except methods.NoDemonstrations as e:  # the other seeds go on; this one is reported at the end
             missing.append(e)
     ks = sorted(built)
-    if len(seeds) == 1:
-        trained = [built[k] for k in ks]
-    elif len(ks) > 1:
+    for k in range(len(seeds)):  # checkpoints not handed to the batched loop (which closes its own)
+        if len(ks) < 2 or k not in built:
+            opened[k][0].close()
+    if len(ks) > 1:
         trained = _train_batched(task_name, method, config, [seeds[k] for k in ks], [out_dirs[k] for k in ks],
                                  [built[k] for k in ks], [opened[k][0] for k in ks], resume, progress,
                                  stop_after, evaluate)
