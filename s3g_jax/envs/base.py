@@ -72,6 +72,9 @@ class Task:
       obs_fn: (x [dX], image) -> observation; default: x itself.
       set_const: whether the native backend must call mj_setConst after writing
         the parameters (mass changes).
+      exact_limits: step MJX with the exact solve of joint-limit-only constraint
+        problems (``s3g_jax.envs.physics``) instead of MJX's iterative solver; only for
+        models that qualify (``physics.reason``).
       dt: seconds per control step (timestep x substeps).
     """
 
@@ -92,6 +95,7 @@ class Task:
     image_shape: Optional[Tuple[int, int]] = None
     obs_fn: Optional[Callable[[Array, Array], Any]] = None
     set_const: bool = False
+    exact_limits: bool = False
     description: str = ""
 
     # ------------------------------------------------------------------ models
@@ -113,6 +117,13 @@ class Task:
         out = {n: np.array(getattr(m, n)) for n in names}
         out["opt.gravity"] = np.array(m.opt.gravity)
         return out
+
+    @functools.cached_property
+    def mjx_step(self) -> Callable[[mjx.Model, Any], Any]:
+        """One simulator step of the MJX backend (``mjx.step`` unless ``exact_limits``)."""
+        from s3g_jax.envs import physics
+
+        return physics.step_fn(self.mj_model, self.exact_limits)
 
     @property
     def dt(self) -> float:
@@ -236,8 +247,10 @@ class Task:
         m = self.model(params)
         d = state.data.replace(ctrl=u.astype(state.data.ctrl.dtype))
 
+        sim_step = self.mjx_step
+
         def body(d, _):
-            return mjx.step(m, d), None
+            return sim_step(m, d), None
 
         d, _ = jax.lax.scan(body, d, None, length=self.substeps)
         return EnvState(refresh_sensors(m, d), state.image)

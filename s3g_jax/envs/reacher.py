@@ -179,6 +179,7 @@ def make_reacher_mass(tuned: bool = True) -> Task:
         varying="density",
         plot_value=lambda p: np.log10(np.asarray(p["density"])) - 4.0,
         set_const=True,
+        exact_limits=tuned,
         description="2-link reacher; varying arm mass (link density), not observed",
     )
 
@@ -234,5 +235,6 @@ def make_reacher_vision(tuned: bool = True) -> Task:
         plot_value=lambda p: np.arctan2(np.asarray(p["target"])[:, 1], np.asarray(p["target"])[:, 0]),
         image_shape=IMAGE_SHAPE,
         obs_fn=vision_obs,
+        exact_limits=tuned,
         description="2-link reacher; varying target position, seen only in a 64x80 RGB image of t=0",
     )
