@@ -62,7 +62,9 @@ def task_names() -> List[str]:
 def make_task(name: str):
     """A registered task; ``NAME@untuned`` gives the model with MuJoCo's default solver settings
     (and, for obstacle and cheetah, all-pairs collision), for the before/after comparison of the
-    MJX tuning: the registered factory called with ``tuned=False``."""
+    MJX tuning: the registered factory called with ``tuned=False``; ``NAME@iterative`` the tuned
+    model stepped with MJX's iterative constraint solver instead of the exact joint-limit solve
+    (``exact_limits=False``; the reachers)."""
     import dataclasses
 
     from s3g_jax import envs
@@ -70,8 +72,10 @@ def make_task(name: str):
     base, _, variant = name.partition("@")
     if not variant:
         return envs.make(name)
+    if variant == "iterative":
+        return dataclasses.replace(envs.make(base), name=name, exact_limits=False)
     if variant != "untuned":
-        raise ValueError(f"task {name!r}: the only variant is NAME@untuned")
+        raise ValueError(f"task {name!r}: the variants are NAME@untuned and NAME@iterative")
     return dataclasses.replace(envs.factory(base)(tuned=False), name=name)
 
 
