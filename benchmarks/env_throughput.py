@@ -44,7 +44,7 @@ import mujoco
 import numpy as np
 
 from benchmarks.common import finish_info, machine_info, machine_line, timed, update_readme, write_json
-from s3g_jax.envs.native import native_reset, native_step
+from s3g_jax.envs.native import model_fields, native_reset, native_step
 
 DEFAULT_OUT = os.path.join("benchmarks", "results", "env_throughput_cpu.json")
 
@@ -120,15 +120,18 @@ def mjx_fn(task, chunk=None):
 
 
 def native_fn(task, nthread: int):
-    def run(params, q, v, gain, noise):
+    """jit(params, (qpos, qvel, sensordata) at the reset, gain, noise [K, N, dU]) -> final x [N, dX];
+    the reset is computed outside the timed call, as for MJX."""
+    def run(params, state, gain, noise):
+        fields = model_fields(task, params)  # as the samplers do: once per rollout
+
         def body(c, e):
             q, v, s = c
             x = jax.vmap(task.features)(q, v, s)
             u = x @ gain.T + e
-            return native_step(task, params, q, v, u, nthread=nthread), None
+            return native_step(task, params, q, v, u, nthread=nthread, fields=fields), None
 
-        s0 = native_reset(task, params, nthread=nthread)[2]
-        (q, v, s), _ = jax.lax.scan(body, (q, v, s0), noise)
+        (q, v, s), _ = jax.lax.scan(body, state, noise)
         return jax.vmap(task.features)(q, v, s)
 
     return jax.jit(run)
@@ -177,11 +180,10 @@ def bench_task(task, sizes, steps, budget, chunks, threads, repeats, skip, log) 
                     t = timed(lambda: mjx_chunk[c](params, state0, gain, noise), repeats)
                     add(record(task, "mjx", f"mjx_chunk{c}", n, k, t, chunk=c))
         if "native" not in skip:
-            q0 = jnp.broadcast_to(jnp.asarray(task.qpos0, jnp.float32), (n, m.nq))
-            v0 = jnp.broadcast_to(jnp.asarray(task.qvel0, jnp.float32), (n, m.nv))
             for th in threads:
                 f = natives[th]
-                t = timed(lambda: f(params, q0, v0, gain, noise), repeats)
+                s0 = jax.block_until_ready(jax.jit(lambda p: native_reset(task, p, nthread=th))(params))
+                t = timed(lambda: f(params, s0, gain, noise), repeats)
                 add(record(task, "native", f"native_t{th}", n, k, t, nthread=th))
         if "rollout" not in skip:
             d = mujoco.MjData(m)

@@ -202,6 +202,7 @@ def _sample(task, params, policy, key, N, labeled, smooth_noise, noise_sigma, no
         else:
             image = jnp.zeros((B, 0), jnp.uint8)
         state0 = native.native_reset(task, flat_params)
+        fields = native.model_fields(task, flat_params)  # once, not at every control step
 
         def observe_step(state):
             qpos, qvel, sens = state
@@ -210,7 +211,7 @@ def _sample(task, params, policy, key, N, labeled, smooth_noise, noise_sigma, no
 
         def advance(state, u):
             qpos, qvel, _ = state
-            return native.native_step(task, flat_params, qpos, qvel, u, nthread=nthread)
+            return native.native_step(task, flat_params, qpos, qvel, u, nthread=nthread, fields=fields)
 
     def body(state, inputs):
         t, eps = inputs

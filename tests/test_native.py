@@ -173,3 +173,18 @@ def test_native_threads_from_the_environment(monkeypatch):
     monkeypatch.setenv(native.THREADS_ENV, "many")
     with pytest.raises(ValueError, match="S3G_NATIVE_THREADS='many'"):
         native.default_threads()
+
+
+def test_precomputed_fields_give_the_same_step_and_bad_fields_raise():
+    task = _task("reacher_mass")
+    params = {"density": jnp.asarray([1e-4, 1e6, 1e8])}
+    q, v, _ = native_reset(task, params)
+    u = jnp.asarray(np.random.default_rng(3).uniform(-1, 1, (3, 2)), jnp.float32)
+    fields = native.model_fields(task, params)
+    step = jax.jit(lambda p, q, v, u, f: native_step(task, p, q, v, u, fields=f))
+    a = native_step(task, params, q, v, u)
+    b = step(params, q, v, u, fields)
+    for x, y in zip(a, b):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    with pytest.raises(ValueError, match="model_fields"):
+        native_step(task, params, q, v, u, fields={"body_mass": fields["body_mass"]})

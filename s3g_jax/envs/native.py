@@ -24,7 +24,6 @@ cross the boundary as float32; the simulation itself runs in float64.
 
 from __future__ import annotations
 
-import hashlib
 import os
 import threading
 from typing import Dict, Tuple
@@ -56,25 +55,20 @@ class _Sim:
         self.qpos, self.qvel, self.ctrl = b.bind("qpos"), b.bind("qvel"), b.bind("ctrl")
         self.sensordata = b.bind("sensordata")
         self.warmstart = b.bind("qacc_warmstart")
-        self.params_digest = None
+        self.written = None  # copies of the fields last written
         self.lock = threading.Lock()
 
     def write_fields(self, fields: Dict[str, np.ndarray]) -> None:
-        h = hashlib.blake2b(digest_size=16)
-        for name in sorted(fields):
-            a = np.ascontiguousarray(fields[name])
-            h.update(name.encode())
-            h.update(str(a.shape).encode())
-            h.update(a.tobytes())
-        digest = h.digest()
-        if digest == self.params_digest:
-            return
+        last = self.written
+        if (last is not None and last.keys() == fields.keys()
+                and all(np.array_equal(last[k], fields[k]) for k in fields)):
+            return  # a comparison of the last copies costs a tenth of hashing the fields
         for name, value in fields.items():
             target = self.batch.expand(name)
             target[...] = np.asarray(value, np.float64).reshape(target.shape)
         if self.task.set_const:
             self.batch.set_const()
-        self.params_digest = digest
+        self.written = {k: np.array(v, copy=True) for k, v in fields.items()}
 
 
 THREADS_ENV = "S3G_NATIVE_THREADS"
@@ -114,8 +108,10 @@ def clear_cache() -> None:
         _BATCHES.clear()
 
 
-def _fields(task, params) -> Dict[str, Array]:
-    """Per-MDP changed model fields [B, ...] (the same function ``Task.model`` uses)."""
+def model_fields(task, params) -> Dict[str, Array]:
+    """Per-MDP changed model fields [B, ...] (the same function ``Task.model`` uses), for
+    ``native_step(..., fields=...)``: computed once before a loop over control steps instead
+    of at every step."""
     base = {k: jnp.asarray(v) for k, v in task.base_fields.items()}
     return jax.vmap(lambda p: dict(task.param_fields(base, p)))(params)
 
@@ -133,60 +129,65 @@ def _flatten(lead_ndim: int, a: np.ndarray) -> np.ndarray:
     return a.reshape((-1,) + a.shape[lead_ndim:])
 
 
-def _host(task, nthread: int, lead_ndim: int, mode: str, fields, qpos, qvel, u):
-    """Callback body: fields/qpos/qvel/u have lead_ndim (or more, under vmap) leading axes."""
-    qpos = np.asarray(qpos)
-    extra = qpos.ndim - 1 - lead_ndim  # axes added by vmap (broadcast_all)
+def _host(task, nthread: int, lead_ndim: int, mode: str, fields, z):
+    """Callback body: ``z`` [..., nq + nv + nu] packs qpos, qvel and u (one array each way:
+    every array crossing a callback costs about 30 us); fields and z have lead_ndim (or more,
+    under vmap) leading axes. Returns [..., nq + nv + nsensordata]."""
+    m = task.mj_model
+    z = np.asarray(z)
+    extra = z.ndim - 1 - lead_ndim  # axes added by vmap (broadcast_all)
     nl = lead_ndim + extra
-    lead_shape = qpos.shape[:nl]
-    qp = _flatten(nl, qpos)
-    qv = _flatten(nl, qvel)
-    B = qp.shape[0]
+    lead_shape = z.shape[:nl]
+    z = _flatten(nl, z)
+    B = z.shape[0]
     sim = _sim(task, B, nthread)
     flat_fields = {k: _flatten(nl, v) for k, v in fields.items()}
+    out = np.empty((B, m.nq + m.nv + m.nsensordata), np.float32)
     with sim.lock:
         sim.write_fields(flat_fields)
-        sim.qpos[:] = qp
-        sim.qvel[:] = qv
+        sim.qpos[:] = z[:, :m.nq]
+        sim.qvel[:] = z[:, m.nq:m.nq + m.nv]
         sim.warmstart[:] = 0.0  # a pure function of the inputs, whatever ran before
         if mode == "step":
-            sim.ctrl[:] = _flatten(nl, u)
-            stage = mujoco.mjtStage.mjSTAGE_VEL if task.mj_model.nsensordata else mujoco.mjtStage.mjSTAGE_NONE
+            sim.ctrl[:] = z[:, m.nq + m.nv:]
+            stage = mujoco.mjtStage.mjSTAGE_VEL if m.nsensordata else mujoco.mjtStage.mjSTAGE_NONE
             sim.batch.step(nstep=task.substeps, stage=stage)
         else:
             sim.ctrl[:] = 0.0
             sim.batch.forward(stage=mujoco.mjtStage.mjSTAGE_VEL)
-        out = (
-            np.array(sim.qpos, np.float32).reshape(lead_shape + (-1,)),
-            np.array(sim.qvel, np.float32).reshape(lead_shape + (-1,)),
-            np.array(sim.sensordata, np.float32).reshape(lead_shape + (-1,)),
-        )
-    return out
+        out[:, :m.nq] = sim.qpos
+        out[:, m.nq:m.nq + m.nv] = sim.qvel
+        out[:, m.nq + m.nv:] = sim.sensordata
+    return out.reshape(lead_shape + (-1,))
 
 
-def _call(task, params, qpos, qvel, u, nthread: int, mode: str):
+def _call(task, params, qpos, qvel, u, nthread: int, mode: str, fields=None):
     m = task.mj_model
     lead = qpos.shape[:-1]
     sizes = {k: jnp.shape(v)[0] if jnp.ndim(v) else None for k, v in params.items()}
     if any(b != lead[0] for b in sizes.values()):
         raise ValueError(f"task {task.name!r}: params need the state's leading axis B={lead[0]}, got {sizes}")
-    fields = _fields(task, params)
+    if fields is None:
+        fields = model_fields(task, params)
+    else:
+        want = jax.eval_shape(lambda p: model_fields(task, p), params)
+        got = jax.tree_util.tree_map(lambda a: jax.ShapeDtypeStruct(jnp.shape(a), jnp.result_type(a)), fields)
+        if jax.tree_util.tree_structure(got) != jax.tree_util.tree_structure(want) or any(
+                a.shape != b.shape for a, b in zip(jax.tree_util.tree_leaves(got), jax.tree_util.tree_leaves(want))):
+            raise ValueError(f"task {task.name!r}: fields must be model_fields(task, params) of these params")
     _check(task, fields)
-    out_shape = (
-        jax.ShapeDtypeStruct(lead + (m.nq,), jnp.float32),
-        jax.ShapeDtypeStruct(lead + (m.nv,), jnp.float32),
-        jax.ShapeDtypeStruct(lead + (m.nsensordata,), jnp.float32),
-    )
+    out_shape = jax.ShapeDtypeStruct(lead + (m.nq + m.nv + m.nsensordata,), jnp.float32)
 
-    def cb(fields, qpos, qvel, u):
-        return _host(task, nthread, len(lead), mode, fields, qpos, qvel, u)
+    def cb(fields, z):
+        return _host(task, nthread, len(lead), mode, fields, z)
 
-    return jax.pure_callback(
-        cb, out_shape, fields, qpos, qvel, u, vmap_method="broadcast_all"
-    )
+    z = jnp.concatenate([qpos, qvel, u], axis=-1)
+    out = jax.pure_callback(cb, out_shape, fields, z, vmap_method="broadcast_all")
+    return out[..., :m.nq], out[..., m.nq:m.nq + m.nv], out[..., m.nq + m.nv:]
 
 
-def native_step(task, params, qpos: Array, qvel: Array, u: Array, nthread: int = 0) -> Tuple[Array, Array, Array]:
+def native_step(task, params, qpos: Array, qvel: Array, u: Array, nthread: int = 0,
+                fields=None) -> Tuple[Array, Array, Array]:
     """One control step of B MDPs in native MuJoCo.
 
     Args:
@@ -195,6 +196,8 @@ def native_step(task, params, qpos: Array, qvel: Array, u: Array, nthread: int =
       qpos [B, nq], qvel [B, nv]: the state; u [B, dU]: the controls (held for
         ``task.substeps`` simulator steps).
       nthread: threads of the batch (0: all CPUs).
+      fields: ``model_fields(task, params)``, if already computed (inside a loop over
+        control steps, compute it once outside); None computes it here.
 
     Returns:
       (qpos [B, nq], qvel [B, nv], sensordata [B, nsensordata]) float32 at the new
@@ -208,7 +211,7 @@ def native_step(task, params, qpos: Array, qvel: Array, u: Array, nthread: int =
         raise ValueError(f"qpos/qvel must be [B, {m.nq}] / [B, {m.nv}], got {qpos.shape} / {qvel.shape}")
     if u.shape != qpos.shape[:-1] + (m.nu,):
         raise ValueError(f"u must be [B, {m.nu}], got {u.shape}")
-    return _call(task, params, qpos, qvel, u, nthread, "step")
+    return _call(task, params, qpos, qvel, u, nthread, "step", fields)
 
 
 def native_reset(task, params, nthread: int = 0) -> Tuple[Array, Array, Array]:
