@@ -171,9 +171,7 @@ def _call(task, params, qpos, qvel, u, nthread: int, mode: str, fields=None):
         fields = model_fields(task, params)
     else:
         want = jax.eval_shape(lambda p: model_fields(task, p), params)
-        got = jax.tree_util.tree_map(lambda a: jax.ShapeDtypeStruct(jnp.shape(a), jnp.result_type(a)), fields)
-        if jax.tree_util.tree_structure(got) != jax.tree_util.tree_structure(want) or any(
-                a.shape != b.shape for a, b in zip(jax.tree_util.tree_leaves(got), jax.tree_util.tree_leaves(want))):
+        if {k: jnp.shape(v) for k, v in fields.items()} != {k: v.shape for k, v in want.items()}:
             raise ValueError(f"task {task.name!r}: fields must be model_fields(task, params) of these params")
     _check(task, fields)
     out_shape = jax.ShapeDtypeStruct(lead + (m.nq + m.nv + m.nsensordata,), jnp.float32)

@@ -20,8 +20,8 @@ exact where the iterative solver stops after ``opt.iterations`` steps. Everythin
 the step (kinematics, smooth dynamics, the constraint rows, the RK4 or Euler integration)
 is MJX's own.
 
-``step_fn(mj_model, exact)`` returns ``mjx.step`` or this step; ``supports(mj_model)``
-says whether a model qualifies (and ``reason`` why not).
+``step_fn(mj_model, exact_limits)`` returns ``mjx.step`` or this step; ``reason(mj_model)``
+says why a model does not qualify (None if it does).
 """
 
 from __future__ import annotations
@@ -35,9 +35,11 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
+from s3g_jax import linalg
+
 MAX_ROWS = 4  # 16 candidate active sets
 
-_RK4_A = (0.5, 0.5, 1.0)  # the diagonal of the classic tableau (its only non-zeros)
+_RK4_A = (0.5, 0.5, 1.0)  # the diagonal of the classic tableau (its only non-zeros; also its nodes)
 _RK4_B = (1.0 / 6.0, 1.0 / 3.0, 1.0 / 3.0, 1.0 / 6.0)
 
 
@@ -64,13 +66,11 @@ def reason(m: mujoco.MjModel) -> Optional[str]:
     return None
 
 
-def supports(m: mujoco.MjModel) -> bool:
-    return reason(m) is None
-
-
 def _spd_solve(H: jax.Array, b: jax.Array) -> jax.Array:
-    """a with H a = b for symmetric positive definite H [..., n, n], b [..., n]; an unrolled
-    Cholesky (n static and small: batched LAPACK calls cost more than the arithmetic)."""
+    """a with H a = b for symmetric positive definite H [..., n, n], b [..., n]: Cholesky
+    unrolled over the static, small n. ``linalg.cho_solve(linalg.cholesky(H), b)`` gives the
+    same solve with ``fori_loop``s; inside the four RK4 stages of every substep it made the
+    reacher's MJX step 9 % slower (256 MDPs, alternated in one process)."""
     n = H.shape[-1]
     L = [[None] * n for _ in range(n)]
     for j in range(n):
@@ -86,6 +86,7 @@ def _spd_solve(H: jax.Array, b: jax.Array) -> jax.Array:
     return jnp.stack(x, axis=-1)
 
 
+@linalg.full_precision
 def solve_limits(m: mjx.Model, d: mjx.Data) -> mjx.Data:
     """The exact constraint solve (module docstring) of one MDP: sets ``qacc``,
     ``qfrc_constraint`` and the rows' forces, as ``mjx.solve`` does. ``d`` holds the smooth
@@ -130,18 +131,18 @@ def _rk4(m: mjx.Model, d: mjx.Data) -> mjx.Data:
     q0, v0, t0 = d.qpos, d.qvel, d.time
     qvel, qacc = _RK4_B[0] * v0, _RK4_B[0] * d.qacc
     kv, ka = v0, d.qacc
-    for a, b, c in zip(_RK4_A, _RK4_B[1:], (0.5, 0.5, 1.0)):
+    for a, b in zip(_RK4_A, _RK4_B[1:]):
         kq = q0 + a * kv * h
         kv = v0 + a * ka * h
-        d = forward(m, d.replace(qpos=kq, qvel=kv, time=t0 + c * h))
+        d = forward(m, d.replace(qpos=kq, qvel=kv, time=t0 + a * h))
         ka = d.qacc
         qvel, qacc = qvel + b * kv, qacc + b * ka
     return d.replace(qpos=q0 + qvel * h, qvel=v0 + qacc * h, time=t0 + h, qacc_warmstart=d.qacc)
 
 
 def step(m: mjx.Model, d: mjx.Data) -> mjx.Data:
-    """One simulator step: ``mjx.step`` with the exact limit solve (a model for which
-    ``supports`` holds; not checked here, ``step_fn`` checks)."""
+    """One simulator step: ``mjx.step`` with the exact limit solve (a model that qualifies,
+    ``reason`` None; not checked here, ``step_fn`` checks)."""
     d = forward(m, d)
     if m.opt.integrator == mujoco.mjtIntegrator.mjINT_RK4:
         return _rk4(m, d)
