@@ -209,3 +209,41 @@ def test_conv2d_equals_flax_conv_values_and_derivatives():
             lambda c, _: (c, jax.grad(loss(new))(c, x)), p, None, length=2)[1])
         for a, b in zip(jax.tree.leaves(step(p)), jax.tree.leaves(g_ref[0])):
             np.testing.assert_allclose(a[1], b, rtol=1e-5, atol=1e-5 * float(jnp.abs(b).max()))
+
+
+def test_conv2d_same_derivatives_as_convolutions_equal_lax():
+    """conv2d_same's derivative (NHWC convolutions for the kernel and, at stride 1, the input
+    cotangent; patches for a strided input) equals lax's on odd and even kernels, strides
+    larger than the kernel (no padding), per-image vmap (as the S-step's trunk runs) and jit:
+    value, gradient and forward-mode tangent."""
+    from jax import lax
+
+    def ref(x, k, s):
+        dn = lax.conv_dimension_numbers(x.shape, k.shape, ("NHWC", "HWIO", "NHWC"))
+        return lax.conv_general_dilated(x, k, (s, s), "SAME", dimension_numbers=dn)
+
+    cases = [((3, 10, 13, 4), 5, 1), ((3, 10, 13, 4), 4, 1), ((3, 10, 13, 4), 4, 2), ((3, 9, 11, 2), 3, 2),
+             ((3, 8, 7, 2), 2, 3)]
+    for n, (shape, ksz, s) in enumerate(cases):
+        x = _randn(30 + n, shape)
+        k = _randn(40 + n, (ksz, ksz, shape[-1], 6))
+        y_ref = ref(x, k, s)
+        ct = _randn(50 + n, y_ref.shape)
+        loss = lambda f: lambda x, k: jnp.sum(jnp.tanh(f(x, k, s)) * ct)
+        new, per_image = networks.conv2d_same, lambda x, k, s: jax.vmap(
+            lambda xi: networks.conv2d_same(xi[None], k, s)[0])(x)
+        g_ref = jax.grad(loss(ref), argnums=(0, 1))(x, k)
+        tol = lambda b: dict(rtol=1e-5, atol=1e-5 * float(jnp.abs(b).max()))
+        for f in (new, per_image):
+            np.testing.assert_array_equal(np.asarray(jax.jit(f, static_argnums=2)(x, k, s)), np.asarray(y_ref))
+            for a, b in zip(jax.jit(jax.grad(loss(f), argnums=(0, 1)))(x, k), g_ref):
+                np.testing.assert_allclose(a, b, **tol(b))
+            tangents = (jnp.cos(x), jnp.sin(k))
+            t_ref = jax.jvp(lambda x, k: ref(x, k, s), (x, k), tangents)[1]
+            t_new = jax.jit(lambda x, k, dx, dk: jax.jvp(lambda x, k: f(x, k, s), (x, k), (dx, dk))[1])(x, k, *tangents)
+            np.testing.assert_allclose(t_new, t_ref, **tol(t_ref))
+        # per-example gradients (vmap of grad) over the batch
+        per_example = lambda f: jax.jit(jax.vmap(jax.grad(
+            lambda xi, k: jnp.sum(jnp.tanh(f(xi[None], k, s))), argnums=(0, 1)), in_axes=(0, None)))
+        for a, b in zip(per_example(new)(x, k), per_example(ref)(x, k)):
+            np.testing.assert_allclose(a, b, **tol(b))

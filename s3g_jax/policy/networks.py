@@ -117,20 +117,57 @@ def _patches(x: Array, kh: int, kw: int, stride: int) -> Array:
     return jnp.concatenate(cols, axis=-1)
 
 
+def _nhwc_conv(x: Array, kernel: Array, stride: int, padding, rhs_dilation: int = 1) -> Array:
+    """``lax.conv_general_dilated`` with x NHWC, kernel HWIO, output NHWC (the layout XLA's CPU
+    convolution handles fast)."""
+    dn = lax.conv_dimension_numbers(x.shape, kernel.shape, ("NHWC", "HWIO", "NHWC"))
+    return lax.conv_general_dilated(x, kernel, (stride, stride), padding, lhs_dilation=(1, 1),
+                                    rhs_dilation=(rhs_dilation, rhs_dilation), dimension_numbers=dn,
+                                    feature_group_count=1)
+
+
+def _kernel_cotangent(x: Array, dy: Array, kh: int, kw: int, stride: int) -> Array:
+    """The kernel gradient of ``conv2d_same(x, ., stride)`` at output cotangent dy [B, Ho, Wo, O]:
+    dk[i, j, c, o] = sum_{b, h, w} xp[b, h * stride + i, w * stride + j, c] dy[b, h, w, o]
+    (xp: x padded as "SAME"), written as one NHWC / HWIO convolution with the batch and channel
+    axes swapped (images: the C input channels; kernel: dy, window Ho x Wo, dilation stride)."""
+    _, H, W, _ = x.shape
+    Ho, Wo = dy.shape[1:3]
+    (t, b), (l, r) = _same_padding(H, kh, stride), _same_padding(W, kw, stride)
+    xp = jnp.pad(x, ((0, 0), (t, b), (l, r), (0, 0)))[:, :(Ho - 1) * stride + kh, :(Wo - 1) * stride + kw]
+    out = _nhwc_conv(jnp.transpose(xp, (3, 1, 2, 0)), jnp.transpose(dy, (1, 2, 0, 3)), 1, "VALID",
+                     rhs_dilation=stride)  # [C, kh, kw, O]
+    return jnp.transpose(out, (1, 2, 0, 3))
+
+
+def _input_cotangent(dy: Array, kernel: Array) -> Array:
+    """The input gradient of a stride-1 ``conv2d_same(., kernel, 1)`` at cotangent dy: the
+    convolution of dy with the flipped kernel, input and output channels swapped, padding
+    mirrored (one NHWC / HWIO convolution)."""
+    kh, kw = kernel.shape[:2]
+    H, W = dy.shape[1:3]
+    (t, b), (l, r) = _same_padding(H, kh, 1), _same_padding(W, kw, 1)
+    return _nhwc_conv(dy, jnp.swapaxes(jnp.flip(kernel, (0, 1)), 2, 3), 1,
+                      ((kh - 1 - t, kh - 1 - b), (kw - 1 - l, kw - 1 - r)))
+
+
 @functools.partial(jax.custom_jvp, nondiff_argnums=(2,))
 def conv2d_same(x: Array, kernel: Array, stride: int) -> Array:
     """2-D "SAME" convolution, x [B, H, W, C] (NHWC), kernel [kh, kw, C, O] (HWIO).
 
     The value is ``lax.conv_general_dilated`` exactly as ``flax.linen.Conv`` calls it. The
-    derivative is the same linear map written as im2col patches times the kernel matrix, so
-    that reverse mode transposes it into matrix products and pads instead of XLA's
-    transposed convolutions: on CPU those are emitted as slow generic loops inside a
-    ``lax.scan`` (the S-step's Adam steps), about 9x slower than the same gradient outside
-    a loop; the patch form is fast in both places.
+    derivative is the same linear map, written so that reverse mode gets convolutions in the
+    NHWC / HWIO layout XLA's CPU backend runs fast. lax's own transposes of a convolution are
+    convolutions with permuted dimension numbers (the input gradient reads the kernel as HWOI,
+    the kernel gradient swaps the input's batch and channel axes), which XLA on CPU runs as
+    generic loops, 15 to 25x slower on the vision trunk's shapes. Here each tangent map is
+    defined as the transpose (``jax.linear_transpose``) of the wanted cotangent map,
+    :func:`_kernel_cotangent` and, for stride 1, :func:`_input_cotangent`, so transposing it
+    back gives those NHWC / HWIO convolutions. A strided layer's input tangent is im2col patches
+    times the kernel matrix (whose transpose is matrix products and pads). Forward and reverse
+    mode give lax's derivative to float32 rounding.
     """
-    dn = lax.conv_dimension_numbers(x.shape, kernel.shape, ("NHWC", "HWIO", "NHWC"))
-    return lax.conv_general_dilated(x, kernel, (stride, stride), "SAME", lhs_dilation=(1, 1),
-                                    rhs_dilation=(1, 1), dimension_numbers=dn, feature_group_count=1)
+    return _nhwc_conv(x, kernel, stride, "SAME")
 
 
 def _conv2d_same_jvp(stride, primals, tangents):
@@ -138,12 +175,15 @@ def _conv2d_same_jvp(stride, primals, tangents):
     dx, dk = tangents
     y = conv2d_same(x, kernel, stride)
     kh, kw, _, O = kernel.shape
-    mat = lambda k: jnp.reshape(k, (-1, O))
+    out = jax.ShapeDtypeStruct(y.shape, y.dtype)
     dy = jnp.zeros_like(y)
     if not isinstance(dx, SymbolicZero):
-        dy = dy + _patches(dx, kh, kw, stride) @ mat(kernel)
+        if stride == 1:
+            dy = dy + jax.linear_transpose(lambda c: _input_cotangent(c, kernel), out)(dx)[0]
+        else:
+            dy = dy + _patches(dx, kh, kw, stride) @ jnp.reshape(kernel, (-1, O))
     if not isinstance(dk, SymbolicZero):
-        dy = dy + _patches(x, kh, kw, stride) @ mat(dk)
+        dy = dy + jax.linear_transpose(lambda c: _kernel_cotangent(x, c, kh, kw, stride), out)(dk)[0]
     return y, dy
 
 
