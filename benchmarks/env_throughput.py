@@ -64,7 +64,9 @@ def make_task(name: str):
     (and, for obstacle and cheetah, all-pairs collision), for the before/after comparison of the
     MJX tuning: the registered factory called with ``tuned=False``; ``NAME@iterative`` the tuned
     model stepped with MJX's iterative constraint solver instead of the exact joint-limit solve
-    (``exact_limits=False``; the reachers)."""
+    (``exact_limits=False``; the reachers); ``NAME@convex`` the tuned model colliding capsules with
+    boxes through MJX's general convex routine instead of its planar closed form
+    (``planar_walls=False``; the cheetah)."""
     import dataclasses
 
     from s3g_jax import envs
@@ -74,8 +76,10 @@ def make_task(name: str):
         return envs.make(name)
     if variant == "iterative":
         return dataclasses.replace(envs.make(base), name=name, exact_limits=False)
+    if variant == "convex":
+        return dataclasses.replace(envs.make(base), name=name, planar_walls=False)
     if variant != "untuned":
-        raise ValueError(f"task {name!r}: the variants are NAME@untuned and NAME@iterative")
+        raise ValueError(f"task {name!r}: the variants are NAME@untuned, NAME@iterative and NAME@convex")
     return dataclasses.replace(envs.factory(base)(tuned=False), name=name)
 
 

@@ -75,6 +75,10 @@ class Task:
       exact_limits: step MJX with the exact solve of joint-limit-only constraint
         problems (``s3g_jax.envs.physics``) instead of MJX's iterative solver; only for
         models that qualify (``physics.reason``).
+      planar_walls: collide capsules with boxes in MJX through the closed form of MJX's own
+        capsule-box contact for capsules moving in a plane through an axis-aligned box
+        (``s3g_jax.envs.collide``; same contacts to float32 rounding, cheaper); only for
+        models that qualify (``collide.reason``).
       dt: seconds per control step (timestep x substeps).
     """
 
@@ -96,6 +100,7 @@ class Task:
     obs_fn: Optional[Callable[[Array, Array], Any]] = None
     set_const: bool = False
     exact_limits: bool = False
+    planar_walls: bool = False
     description: str = ""
 
     # ------------------------------------------------------------------ models
@@ -120,10 +125,11 @@ class Task:
 
     @functools.cached_property
     def mjx_step(self) -> Callable[[mjx.Model, Any], Any]:
-        """One simulator step of the MJX backend (``mjx.step`` unless ``exact_limits``)."""
-        from s3g_jax.envs import physics
+        """One simulator step of the MJX backend (``mjx.step`` unless ``exact_limits`` or
+        ``planar_walls``)."""
+        from s3g_jax.envs import collide, physics
 
-        return physics.step_fn(self.mj_model, self.exact_limits)
+        return collide.step_fn(self.mj_model, self.planar_walls, physics.step_fn(self.mj_model, self.exact_limits))
 
     @property
     def dt(self) -> float:

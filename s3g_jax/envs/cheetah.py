@@ -177,5 +177,6 @@ def make_cheetah_jump(tuned: bool = True) -> Task:
         success_fn=success,
         varying="wall_height",
         plot_value=lambda p: np.asarray(p["wall_height"]),
+        planar_walls=tuned,
         description="planar half-cheetah at 10% gravity jumping a wall; varying wall height",
     )
