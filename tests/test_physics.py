@@ -128,6 +128,8 @@ def test_vmap_equals_a_loop_over_mdps():
 def test_models_with_contacts_do_not_qualify(name, why):
     task = envs.make(name)
     assert physics.reason(task.mj_model) == why
-    assert physics.step_fn(task.mj_model, exact_limits=False) is mjx.step
+    # The task's MJX step is MJX's own (the cheetah's wraps it only to swap its wall collider).
+    step = task.mjx_step
+    assert (step.__wrapped__ if task.planar_walls else step) is mjx.step
     with pytest.raises(ValueError, match="exact_limits.*does not qualify"):
         physics.step_fn(task.mj_model, exact_limits=True)
