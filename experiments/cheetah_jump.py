@@ -6,9 +6,12 @@ from s3g_jax.algo.s3g import IOCConfig
 
 from experiments.base import ExperimentConfig, RegressionConfig
 
-# ref 2.4, cheetah_hop: 30 iterations x 20 = 600 (Table 2; the demos came from iteration 30)
+# ref 2.4, cheetah_hop: 30 iterations x 20 = 600 (Table 2; the demos came from iteration 30).
+# min_step_mult 0.3 where the original has 0.1: the multiplier reaches its floor within 3 to 5
+# iterations in every seed, and at 0.1 (a KL of 20 per iteration) 2 of 12 seeds never learned to
+# clear the labeled wall; at 0.3 all 12 did (docs/fidelity.md).
 RL = MDGPSConfig(
-    mode="traj_opt", iterations=30, num_samples=20, kl_step=1.0, min_step_mult=0.1, max_step_mult=10.0,
+    mode="traj_opt", iterations=30, num_samples=20, kl_step=1.0, min_step_mult=0.3, max_step_mult=10.0,
     entropy_weight=1.0, init="lqr", init_gains=0.0, init_var=1e-2,
     dyn_max_clusters=20, dyn_min_samples_per_cluster=40, dyn_max_samples=20, dyn_em_iters=20)
 
