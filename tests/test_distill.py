@@ -131,8 +131,10 @@ def test_distill_loss_and_weight_decay_and_frozen():
 
 
 def _shared_image_problem(B=12, K=3, dO=4, dU=2):
-    """A tiny conv policy and B rows that share K images (row b sees image index[b])."""
-    mod = networks.ConvPolicy(out_dim=dU, hidden=(6,), num_filters=(3, 3), init_std=0.3)
+    """A tiny conv policy and B rows that share K images (row b sees image index[b]).
+    Weights of std 0.3 on [0, 1] pixels (input_scale 1) keep the spatial softmax away from
+    saturation, so float32 rounding does not dominate the comparisons."""
+    mod = networks.ConvPolicy(out_dim=dU, hidden=(6,), num_filters=(3, 3), init_std=0.3, input_scale=1.0)
     rng = np.random.default_rng(11)
     images = jnp.asarray(rng.integers(0, 256, size=(K, 8, 10, 3)), jnp.uint8)
     index = jnp.asarray(rng.integers(0, K, size=B), jnp.int32)

@@ -97,7 +97,7 @@ def test_conv_policy_shapes_and_features():
     assert out.shape == (2,)
     assert f.shape == (30,)
     assert bool(jnp.all(jnp.abs(f) <= 0.5))
-    # uint8 input is cast to [0, 1]
+    # a uint8 image and the same image as floats in [0, 1] give the same features
     np.testing.assert_allclose(f_u8, f, atol=1e-4)
     # batched calls = per-example calls
     np.testing.assert_allclose(fb[0], f, atol=1e-5)
@@ -147,6 +147,31 @@ def test_features_track_a_bright_blob():
     np.testing.assert_allclose(f1[1::2] - y0, 0.0, atol=0.03)
     np.testing.assert_allclose(f2[1::2] - y0, 12 / 32, atol=0.03)
     np.testing.assert_allclose(f2[0::2] - x0, 0.0, atol=0.03)
+
+
+def test_conv_policy_sees_the_target_at_initialisation():
+    """With the original's initialisation (N(0, 0.01^2) weights, zero biases) the feature points
+    must depend on where a target sits in the image from the start: the conv stack sees raw pixel
+    values (input_scale 255), as the original's did. On [0, 1] pixels the three bias-free ReLU
+    layers scale every logit by 1/255 and the features of two such images differ by about 3e-6,
+    too little for the S-step to pick up (the vision RL policy then learned one target in some
+    seeds)."""
+
+    def image(r, c):
+        a = np.full((64, 80, 3), 200, np.uint8)
+        a[r:r + 4, c:c + 4] = (230, 25, 25)
+        return jnp.asarray(a)
+
+    imgs = jnp.stack([image(10, 10), image(40, 60)])
+    spreads = {}
+    for scale in (255.0, 1.0):
+        mod = networks.ConvPolicy(out_dim=2, input_scale=scale)
+        params = networks.init_policy(mod, jax.random.key(0), _conv_obs(imgs[0]))
+        f = jax.vmap(networks.make_features_fn(mod), in_axes=(None, 0))(params, imgs)
+        spreads[scale] = float(jnp.abs(f[0] - f[1]).max())
+    assert networks.ConvPolicy(out_dim=2).input_scale == 255.0
+    assert spreads[255.0] > 2e-4, spreads
+    assert spreads[1.0] < 2e-5, spreads  # the former [0, 1] input: almost blind
 
 
 def test_conv_split_trunk_head_equals_full_apply():

@@ -218,17 +218,23 @@ class ConvTrunk(nn.Module):
 
     conv1 5x5 stride 2 SAME ReLU (64x80 -> 32x40), conv2 and conv3 5x5 stride 1 SAME
     ReLU, then :func:`spatial_softmax`. 15 filters each gives 30 feature points.
-    Weights N(0, init_std^2), biases 0 (original). The layers are :class:`Conv2D`
+    Weights N(0, init_std^2), biases 0 (original). The image enters as
+    ``input_scale * as_float_image(image)``: with the default 255 the conv stack sees raw pixel
+    values, as the original's did. The scale matters at initialisation: the three bias-free
+    ReLU layers are linear in it, so with N(0, 0.01^2) weights on [0, 1] pixels the spatial
+    softmax's logits are about 5e-4 and the feature points vary over the images by about 1e-6
+    (the network starts blind to the target), on raw pixels by about 255 times more. The layers are :class:`Conv2D`
     (``flax.linen.Conv``'s parameters and values, a gradient that is fast inside loops).
     """
 
     num_filters: Sequence[int] = (15, 15, 15)
     kernel_size: int = 5
     init_std: float = 0.01
+    input_scale: float = 255.0
 
     @nn.compact
     def __call__(self, image: Array) -> Array:
-        h = as_float_image(image)
+        h = self.input_scale * as_float_image(image)
         for i, f in enumerate(self.num_filters):
             h = Conv2D(f, self.kernel_size, stride=2 if i == 0 else 1, init_std=self.init_std,
                        name=f"conv{i + 1}")(h)
@@ -257,9 +263,10 @@ class ConvPolicy(nn.Module):
     hidden: Sequence[int] = (20, 20, 20)
     num_filters: Sequence[int] = (15, 15, 15)
     init_std: float = 0.01
+    input_scale: float = 255.0  # see ConvTrunk
 
     def setup(self):
-        self.trunk = ConvTrunk(num_filters=self.num_filters, init_std=self.init_std)
+        self.trunk = ConvTrunk(num_filters=self.num_filters, init_std=self.init_std, input_scale=self.input_scale)
         self.head = MLP(self.out_dim, hidden=self.hidden, init_std=self.init_std)
 
     def features(self, image: Array) -> Array:
