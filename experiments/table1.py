@@ -22,6 +22,7 @@ import jax
 import numpy as np
 
 import experiments
+from s3g_jax import envs
 from s3g_jax import evaluate as evaluate_lib
 from s3g_jax import train
 
@@ -92,6 +93,19 @@ def task_config(task_name, quick=False, backend=None):
     return quick_config(config) if quick else config
 
 
+def seed_groups(task_name, seeds, batch_seeds):
+    """How the seeds of one task are trained: all in one program (``batch_seeds``) or one by one.
+
+    Image tasks are not batched on a CPU: under ``vmap`` over seeds every convolution has a
+    batched kernel, which XLA's CPU backend runs as a grouped convolution, about 15 times slower
+    per seed than the seeds one after the other (reacher_vision RL: 200 s against 13 s per
+    iteration for 3 seeds on 2 cores). On a GPU they are batched as asked."""
+    seeds = list(seeds)
+    if batch_seeds and not (jax.default_backend() == "cpu" and envs.make(task_name).image_shape is not None):
+        return [tuple(seeds)]
+    return [(s,) for s in seeds]
+
+
 def _seed_dir(runs_dir, task_name, seed):
     return os.path.join(runs_dir, task_name, f"seed{seed}")
 
@@ -138,7 +152,7 @@ def run_task(task_name, seeds, methods, runs_dir, quick=False, progress=True, ba
     config = task_config(task_name, quick, backend)
     results = {m: [] for m in methods}
     times = {m: 0.0 for m in methods}
-    for group in ([list(seeds)] if batch_seeds else [[s] for s in seeds]):
+    for group in map(list, seed_groups(task_name, seeds, batch_seeds)):
         bases = [_seed_dir(runs_dir, task_name, s) for s in group]
         t0 = time.perf_counter()
         rls = _train_rl(task_name, config, group, bases, progress)
@@ -210,7 +224,7 @@ def run_parallel(tasks, seeds, methods, runs_dir, jobs, quick=False, progress=Tr
     evals, times, failed, pending = {}, {t: {m: 0.0 for m in methods} for t in tasks}, [], {}
     t_start, started = time.perf_counter(), {}
     timeline = [] if timeline is None else timeline
-    groups = [tuple(seeds)] if batch_seeds else [(s,) for s in seeds]
+    groups = {t: seed_groups(t, seeds, batch_seeds) for t in tasks}
 
     def collected():
         out = {}
@@ -230,7 +244,7 @@ def run_parallel(tasks, seeds, methods, runs_dir, jobs, quick=False, progress=Tr
 
     try:
         for t in tasks:
-            for group in groups:
+            for group in groups[t]:
                 submit(t, group, "rl")
         while pending:
             done, _ = cf.wait(pending, return_when=cf.FIRST_COMPLETED)
@@ -466,7 +480,8 @@ if __name__ == "__main__":
                    help="worker processes training (task, seed, method) jobs at once (default 1: one after the other)")
     p.add_argument("--batch-seeds", action="store_true",
                    help="train the seeds of each method in one compiled program (vmap over seeds; fewer "
-                        "compilations and processes, for a GPU); default: one seed after the other")
+                        "compilations and processes, for a GPU; image tasks on a CPU stay one seed after "
+                        "the other, see seed_groups); default: one seed after the other")
     p.add_argument("--merge", nargs="*", help="join these table1.json files into --out instead of running")
     p.add_argument("--collect", metavar="RUNS", help="build the table from the finished runs in RUNS, no training")
     a = p.parse_args()

@@ -455,7 +455,8 @@ def build_parser() -> argparse.ArgumentParser:
                          "cores and device memory are to spare, e.g. a GPU host)")
     sp.add_argument("--batch-seeds", action="store_true",
                     help="train each method's seeds in one compiled program (vmap over seeds: fewer compilations "
-                         "and processes, for a GPU); default: one seed after the other")
+                         "and processes, for a GPU; image tasks on a CPU stay one seed after the other); "
+                         "default: one seed after the other")
     sp.add_argument("--backend", choices=("mjx", "native"), default=None,
                     help="physics of every run (default: each task's config; native is the fast one on a CPU)")
     sp.set_defaults(func=cmd_table)

@@ -175,3 +175,57 @@ def test_em_step_offset_data_matches_float64():
         scale = np.max(np.abs(ref["sigma"][c]))
         np.testing.assert_allclose(g1.sigma[c], ref["sigma"][c], atol=1e-4 * scale)
     assert np.all(np.linalg.eigvalsh(np.asarray(g1.sigma, np.float64)) > 0)
+
+
+_fit_stop = jax.jit(lambda x, g0: gmm.fit(x, g0, 40, early_stop=True))
+
+
+def _reference_stop(hist, max_iters):
+    """M-steps the reference's rule keeps, given the log-likelihoods before each M-step."""
+    prev = -np.inf
+    for i, ll in enumerate(hist[:max_iters]):
+        if ll < prev or abs(ll - prev) < 1e-5 * prev:
+            return i
+        prev = ll
+    return max_iters
+
+
+def test_early_stop_follows_the_reference_rule():
+    """EM with the reference's stop (the log-likelihood fell, or changed by less than 1e-5 of a
+    positive value). (1) The stopping point and the mixture equal those of the fixed-length EM's
+    history cut by the rule (same float32 arithmetic, so exact), on tight clusters (positive
+    log-likelihood: the tolerance test fires) and wide ones; (2) on a well-conditioned case the
+    float64 NumPy EM with the same rule stops at the same iteration with the same mixture; (3)
+    under vmap every data set stops at its own iteration."""
+    fixed_fit = jax.jit(lambda x, g0, n: gmm.fit(x, g0, n), static_argnums=2)
+    xs, g0s, stops = [], [], []
+    for seed, scale in ((40, 0.01), (41, 0.02), (42, 1.0), (43, 0.01)):
+        pts, assign = blobs(seed)
+        x = jnp.asarray(pts * scale, jnp.float32)
+        g0 = _init(x, jnp.asarray(assign), K)
+        _, full_hist = fixed_fit(x, g0, 40)
+        n = _reference_stop(np.asarray(full_hist), 40)
+        g, hist = _fit_stop(x, g0)
+        hist = np.asarray(hist)
+        np.testing.assert_array_equal(hist[:n + 1 if n < 40 else 40], np.asarray(full_hist)[:n + 1 if n < 40 else 40])
+        assert np.all(hist[n:] == hist[min(n, 39)])  # after the stop: the last value repeated
+        want = fixed_fit(x, g0, n)[0] if n > 0 else g0
+        for a, b in zip(jax.tree.leaves(g), jax.tree.leaves(want)):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+        xs.append(x), g0s.append(g0), stops.append(n)
+    assert stops[0] < 40 and stops[1] < 40 and stops[3] < 40, stops  # tight clusters: it fired
+    # (2) float64 NumPy with the same rule, seed 40 (converges cleanly: no rounding-level decrease)
+    pts, assign = blobs(40)
+    ref, ref_hist = npref.gmm_update(pts * 0.01, dict(to_np(g0s[0]), N=P), 40, early_stop=True)
+    assert len(ref_hist) - 1 == stops[0], (len(ref_hist), stops[0])
+    g = _fit_stop(xs[0], g0s[0])[0]
+    np.testing.assert_allclose(g.mu, ref["mu"], rtol=1e-4, atol=1e-6)
+    np.testing.assert_allclose(g.sigma, ref["sigma"], rtol=1e-2, atol=1e-8)
+    # (3) vmap: members stop at different iterations, each equal to its own run
+    xb, gb = jnp.stack(xs), jax.tree.map(lambda *a: jnp.stack(a), *g0s)
+    batched = jax.jit(jax.vmap(lambda x, g0: gmm.fit(x, g0, 40, early_stop=True)))(xb, gb)
+    assert len(set(stops)) > 1, stops
+    for i in range(len(xs)):
+        single = _fit_stop(xs[i], g0s[i])
+        for a, b in zip(jax.tree.leaves(single), jax.tree.leaves(batched)):
+            np.testing.assert_allclose(np.asarray(b[i]), np.asarray(a), rtol=1e-4, atol=1e-8)

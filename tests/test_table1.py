@@ -65,18 +65,28 @@ class _RecordingExecutor:
         return fut
 
 
-def test_batched_jobs_group_the_seeds(tmp_path):
+def test_batched_jobs_group_the_seeds(tmp_path, monkeypatch):
+    # on a GPU every method's seeds are one job, the vision task's S3G and regression too (their
+    # reward reads the RL features from each seed's own frozen policy trunk, part of the batched state)
+    monkeypatch.setattr(table1.jax, "default_backend", lambda: "gpu")
     ex = _RecordingExecutor()
     out = table1.run_parallel(["reacher_vision", "obstacle"], [0, 1, 2], ("rl", "s3g", "regression", "oracle"),
                               str(tmp_path), 2, executor=ex, batch_seeds=True)
     jobs = set(ex.jobs)
     assert len(jobs) == len(ex.jobs)
-    # every method's seeds in one job, the vision task's S3G and regression too (their reward reads
-    # the RL features from each seed's own frozen policy trunk, part of the batched state)
     for t in ("obstacle", "reacher_vision"):
         assert {j for j in jobs if j[0] == t} == {(t, (0, 1, 2), m) for m in ("rl", "s3g", "regression", "oracle")}
     assert ex.jobs.index(("reacher_vision", (0, 1, 2), "rl")) < ex.jobs.index(("reacher_vision", (0, 1, 2), "s3g"))
     assert [r["seed"] for r in out["reacher_vision"][1]["s3g"]] == [0, 1, 2]
+    # on a CPU the image task's seeds stay one per job (a batched convolution kernel is slow there)
+    monkeypatch.setattr(table1.jax, "default_backend", lambda: "cpu")
+    assert table1.seed_groups("reacher_vision", [0, 1, 2], True) == [(0,), (1,), (2,)]
+    assert table1.seed_groups("obstacle", [0, 1, 2], True) == [(0, 1, 2)]
+    ex = _RecordingExecutor()
+    table1.run_parallel(["reacher_vision", "obstacle"], [0, 1], ("rl", "s3g"), str(tmp_path / "cpu"), 2,
+                        executor=ex, batch_seeds=True)
+    assert sorted(ex.jobs) == sorted([("reacher_vision", (s,), m) for s in (0, 1) for m in ("rl", "s3g")]
+                                     + [("obstacle", (0, 1), m) for m in ("rl", "s3g")])
     # without batching, one job per seed as before
     ex = _RecordingExecutor()
     table1.run_parallel(["obstacle"], [0, 1], ("rl", "s3g"), str(tmp_path), 2, executor=ex)

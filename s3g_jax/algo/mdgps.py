@@ -81,7 +81,8 @@ class MDGPSConfig:
     dyn_max_clusters: int = 20
     dyn_min_samples_per_cluster: int = 40
     dyn_max_samples: int = 20
-    dyn_em_iters: int = 20
+    dyn_em_iters: int = 20  # at most this many EM iterations per update (exactly this many without early stop)
+    dyn_em_early_stop: bool = False  # True: the reference's stop (likelihood fell, or changed by < 1e-5 relative)
     dyn_regularization: float = 1e-6
     # network policy and S-step (reference 4.9)
     hidden: Tuple[int, ...] = (40, 40)
@@ -418,7 +419,7 @@ class MDGPS:
         # (one code path with a traced "fresh" flag, not lax.cond: under vmap over seeds the flag is
         # batched and a cond would run both EM fits)
         dyn_prior = jax.vmap(lambda p, k, x, u: dyn_lib.update_prior(p, k, x, u, self.num_clusters, c.dyn_em_iters,
-                                                                     fresh=first))(
+                                                                     fresh=first, early_stop=c.dyn_em_early_stop))(
             state.dyn_prior, prior_keys, traj.x, traj.u)
         dynamics = jax.vmap(lambda x, u, p: dyn_lib.fit(x, u, p, c.dyn_regularization))(traj.x, traj.u, dyn_prior)
 

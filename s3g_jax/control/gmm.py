@@ -5,9 +5,11 @@ The mixture is the prior of the dynamics fit (reference 4.7) and of the policy l
 
 - ``init(key, points, K)``: every point gets a uniformly random cluster; mu_k is the mean of its points,
   Sigma_k = (1/K) sum_{n in k} (x_n - mu_k)(x_n - mu_k)^T + 2e-6 I, equal masses (reference 4.7 step 2).
-- ``fit(points, gmm, num_iters)``: EM from a warm start with a FIXED number of iterations
-  (``lax.scan``): responsibilities per point, masses, weighted means, centred weighted covariances
-  + 1e-6 I; a cluster whose mass drops below 1e-4 / K is refitted with uniform weights over all points.
+- ``fit(points, gmm, num_iters, early_stop=False)``: EM from a warm start with a FIXED number of
+  iterations (``lax.scan``), or with the reference's stopping rule and at most ``num_iters``
+  (``lax.while_loop``): responsibilities per point, masses, weighted means, centred weighted
+  covariances + 1e-6 I; a cluster whose mass drops below 1e-4 / K is refitted with uniform weights
+  over all points.
 - ``inference(gmm, points, n_init)``: the normal-inverse-Wishart hyperparameters (mu0, Phi, m, n0) for a
   batch of query points (reference 4.7 step 3).
 
@@ -185,23 +187,58 @@ def em_step(gmm: GMM, points: Array, weights: Optional[Array] = None) -> tuple[G
     return GMM(mu, sigma, logmass), ll
 
 
+CONVERGENCE_TOL = 1e-5
+"""Relative log-likelihood change below which early-stopped EM ends (the reference's test)."""
+
+
 @linalg.full_precision
 def fit(points: Array, gmm_init: GMM, num_iters: int,
-        weights: Optional[Array] = None) -> tuple[GMM, Array]:
-    """EM with a fixed number of iterations, warm-started from ``gmm_init``.
+        weights: Optional[Array] = None, early_stop: bool = False) -> tuple[GMM, Array]:
+    """EM warm-started from ``gmm_init``: a fixed number of iterations, or at most that many.
 
-    points: [P, D]; gmm_init: K clusters of dimension D; num_iters: static int; weights: [P] or None.
-    Returns (mixture after num_iters M-steps, loglik_history [num_iters]) where loglik_history[i] is the
-    (weighted) log-likelihood of the mixture entering iteration i (so [0] is that of ``gmm_init``), the
-    quantity the reference code tests for its early stop.
+    points: [P, D]; gmm_init: K clusters of dimension D; num_iters: static int; weights: [P] or None;
+    early_stop: static bool. Returns (mixture, loglik_history [num_iters]) where loglik_history[i] is
+    the (weighted) log-likelihood of the mixture entering iteration i (so [0] is that of ``gmm_init``).
+
+    ``early_stop=False``: exactly ``num_iters`` M-steps (``lax.scan``).
+    ``early_stop=True``: the reference's rule (4.7 step 2), in a ``lax.while_loop``: before each
+    M-step the log-likelihood ll of the current mixture is computed, and EM ends, keeping that
+    mixture, when ll fell below the previous iteration's or when |ll - prev| < 1e-5 prev (a test that
+    can only fire for a positive log-likelihood, as in the reference), else after ``num_iters``
+    M-steps. The history entries after the stop repeat the last log-likelihood computed. Under
+    ``vmap`` the loop runs until every batch member has stopped; each keeps its own result.
     """
     chex.assert_rank(points, 2)
     chex.assert_shape(gmm_init.mu, (None, points.shape[1]))
+    n_iters = int(num_iters)
 
-    def body(g, _):
-        return em_step(g, points, weights)
+    if not early_stop:
+        def body(g, _):
+            return em_step(g, points, weights)
 
-    return jax.lax.scan(body, gmm_init, None, length=int(num_iters))
+        return jax.lax.scan(body, gmm_init, None, length=n_iters)
+
+    dtype = points.dtype
+    hist0 = jnp.zeros((n_iters,), dtype)
+
+    def cond(carry):
+        i, _, _, stop, _ = carry
+        return (i < n_iters) & ~stop
+
+    def body(carry):
+        i, g, prev, _, hist = carry
+        new, ll = em_step(g, points, weights)
+        stop = (ll < prev) | (jnp.abs(ll - prev) < CONVERGENCE_TOL * prev)
+        hist = hist.at[i].set(ll)
+        g = jax.tree.map(lambda a, b: jnp.where(stop, a, b), g, new)
+        prev = jnp.where(stop, prev, ll)
+        return i + 1, g, prev, stop, hist
+
+    init = (jnp.zeros((), jnp.int32), gmm_init, jnp.asarray(-jnp.inf, dtype), jnp.zeros((), bool), hist0)
+    i, g, _, _, hist = jax.lax.while_loop(cond, body, init)
+    # entries after the stop: the last computed log-likelihood
+    idx = jnp.minimum(jnp.arange(n_iters), jnp.maximum(i - 1, 0))
+    return g, hist[idx]
 
 
 def cluster_weights(gmm: GMM, points: Array) -> Array:
