@@ -229,3 +229,39 @@ def test_early_stop_follows_the_reference_rule():
         single = _fit_stop(xs[i], g0s[i])
         for a, b in zip(jax.tree.leaves(single), jax.tree.leaves(batched)):
             np.testing.assert_allclose(np.asarray(b[i]), np.asarray(a), rtol=1e-4, atol=1e-8)
+
+
+def test_em_on_dimensions_of_very_different_scales_follows_float64():
+    """Dimensions of scales 0.01 to 100 with a common offset (as a robot's transitions: positions,
+    velocities, actions): float32 EM must follow the float64 NumPy EM. Run on the raw points, the
+    float32 rounding guard (10 eps trace(Sigma) on the diagonal, trace set by the largest scale)
+    swamps the smallest dimension's variance and the log-likelihood stays far below float64's
+    (-4353 against -2807 here); ``fit(standardize=True)`` iterates on standardised points and does
+    not. The standardised EM equals the raw one where the raw one is accurate (the blobs)."""
+    rng = np.random.default_rng(6)
+    p, k, d = 400, 3, 5
+    scales = np.array([0.01, 0.1, 1.0, 10.0, 100.0])
+    lab = rng.integers(0, k, p)
+    centres = rng.normal(size=(k, d)) * 3
+    a = rng.normal(size=(k, d, d)) * 0.4 + np.eye(d)
+    pts = (centres[lab] + np.einsum("nij,nj->ni", a[lab], rng.normal(size=(p, d)))) * scales + 50 * scales
+    x = jnp.asarray(pts, jnp.float32)
+    g0 = _init(x, jnp.asarray(rng.integers(0, k, p)), k)
+    g, hist = jax.jit(lambda x, g0: gmm.fit(x, g0, 30, standardize=True))(x, g0)
+    _, raw_hist = jax.jit(lambda x, g0: gmm.fit(x, g0, 30))(x, g0)
+    ref, ref_hist = npref.gmm_update(pts, dict(to_np(g0), N=p), 30, early_stop=False)
+    assert float(raw_hist[-1]) < ref_hist[-1] - 1000.0  # the raw-point float32 EM falls short
+    pts_b, assign_b = blobs(1)
+    xb = jnp.asarray(pts_b, jnp.float32)
+    gb0 = _init(xb, jnp.asarray(assign_b), K)
+    for a, b in zip(jax.tree.leaves(gmm.fit(xb, gb0, ITERS, standardize=True)),
+                    jax.tree.leaves(gmm.fit(xb, gb0, ITERS))):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-3, atol=1e-3)
+    # (EM passes a saddle around iteration 17 where rounding shifts the path by an iteration)
+    np.testing.assert_allclose(np.asarray(hist), ref_hist, rtol=2e-2)
+    np.testing.assert_allclose(np.asarray(hist)[-1], ref_hist[-1], rtol=3e-3)
+    np.testing.assert_allclose(np.asarray(g.mu) / scales, ref["mu"] / scales, atol=2e-2)
+    sd = np.sqrt(np.einsum("kii->ki", ref["sigma"]))
+    np.testing.assert_allclose(np.einsum("kii->ki", np.asarray(g.sigma)) / sd ** 2, np.ones_like(sd), rtol=3e-2)
+    np.testing.assert_allclose(float(_loglik(g, x)), float(npref.gmm_update(pts, ref, 1, early_stop=False)[1][0]),
+                               rtol=3e-3)

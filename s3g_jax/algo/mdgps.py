@@ -83,6 +83,7 @@ class MDGPSConfig:
     dyn_max_samples: int = 20
     dyn_em_iters: int = 20  # at most this many EM iterations per update (exactly this many without early stop)
     dyn_em_early_stop: bool = False  # True: the reference's stop (likelihood fell, or changed by < 1e-5 relative)
+    dyn_em_standardize: bool = False  # True: EM on per-dimension standardised points (gmm.fit; docs/fidelity.md)
     dyn_regularization: float = 1e-6
     # network policy and S-step (reference 4.9)
     hidden: Tuple[int, ...] = (40, 40)
@@ -419,7 +420,8 @@ class MDGPS:
         # (one code path with a traced "fresh" flag, not lax.cond: under vmap over seeds the flag is
         # batched and a cond would run both EM fits)
         dyn_prior = jax.vmap(lambda p, k, x, u: dyn_lib.update_prior(p, k, x, u, self.num_clusters, c.dyn_em_iters,
-                                                                     fresh=first, early_stop=c.dyn_em_early_stop))(
+                                                                     fresh=first, early_stop=c.dyn_em_early_stop,
+                                                                     standardize=c.dyn_em_standardize))(
             state.dyn_prior, prior_keys, traj.x, traj.u)
         dynamics = jax.vmap(lambda x, u, p: dyn_lib.fit(x, u, p, c.dyn_regularization))(traj.x, traj.u, dyn_prior)
 

@@ -75,7 +75,7 @@ def transition_points(x: Array, u: Array) -> Array:
 @linalg.full_precision
 def update_prior(prior: Optional[DynamicsPrior], key: Array, x: Array, u: Array, num_clusters: int,
                  num_iters: int, capacity: int = DEFAULT_CAPACITY, fresh: Optional[Array] = None,
-                 early_stop: bool = False) -> DynamicsPrior:
+                 early_stop: bool = False, standardize: bool = False) -> DynamicsPrior:
     """Add this iteration's trajectories to the prior and refit its mixture by EM.
 
     prior: the previous ``DynamicsPrior`` or None (first iteration); key: PRNG key (used only for a fresh
@@ -89,7 +89,9 @@ def update_prior(prior: Optional[DynamicsPrior], key: Array, x: Array, u: Array,
     both cases, so under ``vmap`` over a batched flag (seeds at their own iteration) only one EM
     runs, where ``lax.cond`` between the two calls would run both.
     early_stop: static bool; EM ends by the reference's rule, after at most ``num_iters`` iterations
-    (``gmm.fit``), instead of running exactly ``num_iters``.
+    (``gmm.fit``), instead of running exactly ``num_iters``. standardize: static bool; EM on the
+    points standardised per dimension (``gmm.fit``: the same EM, float32 rounding that follows
+    float64 on dimensions of very different scales).
     """
     chex.assert_rank([x, u], 3)
     chex.assert_equal_shape_prefix([x, u], 2)
@@ -123,7 +125,8 @@ def update_prior(prior: Optional[DynamicsPrior], key: Array, x: Array, u: Array,
         if fresh is not None:  # a cond: an unbatched call initialises only when fresh
             gmm0 = jax.lax.cond(fresh, lambda: gmm_lib.init(key, points, k, point_w), lambda: prior.gmm)
             n_init = jnp.where(fresh, jnp.sum(point_w), n_init)
-    mixture, _ = gmm_lib.fit(points, gmm0, num_iters, point_w, early_stop=early_stop)
+    mixture, _ = gmm_lib.fit(points, gmm0, num_iters, point_w, early_stop=early_stop,
+                              standardize=standardize)
 
     total = jnp.maximum(jnp.sum(buf_w), 1.0)
     x0 = buf_x[:, 0]

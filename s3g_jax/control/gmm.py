@@ -66,13 +66,17 @@ def _point_weights(points: Array, weights: Optional[Array]) -> Array:
     return jnp.asarray(weights, points.dtype)
 
 
-def _regularize(sigma: Array, ridge: float) -> Array:
-    """sym(sigma) + (ridge + FLOAT_JITTER eps(dtype) trace(sigma)) I over the last two axes."""
+def _regularize(sigma: Array, ridge) -> Array:
+    """sym(sigma) + diag(ridge) + FLOAT_JITTER eps(dtype) trace(sigma) I over the last two axes.
+
+    ridge: a scalar or a [D] vector (the diagonal ridge)."""
     d = sigma.shape[-1]
     sigma = _sym(sigma)
     trace = jnp.trace(sigma, axis1=-2, axis2=-1)
-    jitter = ridge + FLOAT_JITTER * jnp.finfo(sigma.dtype).eps * jnp.abs(trace)
-    return sigma + jitter[..., None, None] * jnp.eye(d, dtype=sigma.dtype)
+    jitter = FLOAT_JITTER * jnp.finfo(sigma.dtype).eps * jnp.abs(trace)
+    eye = jnp.eye(d, dtype=sigma.dtype)
+    ridge = jnp.broadcast_to(jnp.asarray(ridge, sigma.dtype), (d,))
+    return sigma + jitter[..., None, None] * eye + ridge * eye
 
 
 def _safe_cholesky(sigma: Array) -> Array:
@@ -157,10 +161,11 @@ def init(key: Array, points: Array, num_clusters: int, weights: Optional[Array] 
 
 
 @linalg.full_precision
-def em_step(gmm: GMM, points: Array, weights: Optional[Array] = None) -> tuple[GMM, Array]:
+def em_step(gmm: GMM, points: Array, weights: Optional[Array] = None, ridge=EM_RIDGE) -> tuple[GMM, Array]:
     """One EM iteration. Returns (updated mixture, log-likelihood of the INPUT mixture).
 
-    points: [P, D]; weights: [P] or None.
+    points: [P, D]; weights: [P] or None; ridge: scalar or [D], added to the diagonal of every
+    covariance after the M-step (default EM_RIDGE).
     """
     chex.assert_rank(points, 2)
     k, d = gmm.mu.shape
@@ -182,7 +187,7 @@ def em_step(gmm: GMM, points: Array, weights: Optional[Array] = None) -> tuple[G
     # the product (about half the time of the two-operand form on a CPU; wn >= 0).
     scaled = jnp.sqrt(wn.T)[:, :, None] * (points[None, :, :] - mu[:, None, :])  # [K, P, D]
     sigma = jnp.einsum("knd,kne->kde", scaled, scaled)
-    sigma = _regularize(sigma, EM_RIDGE)
+    sigma = _regularize(sigma, ridge)
     logmass = jnp.log(jnp.maximum(mass, tiny))
     return GMM(mu, sigma, logmass), ll
 
@@ -191,13 +196,24 @@ CONVERGENCE_TOL = 1e-5
 """Relative log-likelihood change below which early-stopped EM ends (the reference's test)."""
 
 
+def _standardizer(points: Array, w: Array) -> tuple[Array, Array]:
+    """Weighted per-dimension mean [D] and scale [D] of the points (scale floored at 1e-3 of the
+    largest, and at 1e-12, so constant dimensions are not divided by zero)."""
+    total = jnp.maximum(jnp.sum(w), jnp.finfo(points.dtype).tiny)
+    mean = jnp.sum(w[:, None] * points, axis=0) / total
+    var = jnp.sum(w[:, None] * (points - mean) ** 2, axis=0) / total
+    std = jnp.sqrt(var)
+    return mean, jnp.maximum(std, jnp.maximum(1e-3 * jnp.max(std), 1e-12))
+
+
 @linalg.full_precision
 def fit(points: Array, gmm_init: GMM, num_iters: int,
-        weights: Optional[Array] = None, early_stop: bool = False) -> tuple[GMM, Array]:
+        weights: Optional[Array] = None, early_stop: bool = False,
+        standardize: bool = False) -> tuple[GMM, Array]:
     """EM warm-started from ``gmm_init``: a fixed number of iterations, or at most that many.
 
     points: [P, D]; gmm_init: K clusters of dimension D; num_iters: static int; weights: [P] or None;
-    early_stop: static bool. Returns (mixture, loglik_history [num_iters]) where loglik_history[i] is
+    early_stop, standardize: static bools. Returns (mixture, loglik_history [num_iters]) where loglik_history[i] is
     the (weighted) log-likelihood of the mixture entering iteration i (so [0] is that of ``gmm_init``).
 
     ``early_stop=False``: exactly ``num_iters`` M-steps (``lax.scan``).
@@ -207,18 +223,42 @@ def fit(points: Array, gmm_init: GMM, num_iters: int,
     can only fire for a positive log-likelihood, as in the reference), else after ``num_iters``
     M-steps. The history entries after the stop repeat the last log-likelihood computed. Under
     ``vmap`` the loop runs until every batch member has stopped; each keeps its own result.
+
+    ``standardize=True``: the iterations run on the points standardised per dimension (x - m) / s,
+    with the mixture mapped in and out (mu -> (mu - m) / s, Sigma -> S^-1 Sigma S^-1) and the ridge mapped too
+    (EM_RIDGE / s^2 on the diagonal), so the result is the raw-space EM's up to rounding: EM is
+    affine-equivariant. Only the rounding changes, and it matters in float32: on the cheetah's
+    transitions (dimension scales 0.2 to 5, near-deterministic contact phases) raw float32 EM
+    stalled at a log-likelihood of about -4e3 where float64 reaches 7.6e4; standardised, 4.7e4
+    (on the mass reacher's, 7.6e4 raw and 8.0e4 standardised against 8.1e4). Off by default: the
+    training runs and their results were made with the raw-point EM (docs/fidelity.md).
     """
     chex.assert_rank(points, 2)
     chex.assert_shape(gmm_init.mu, (None, points.shape[1]))
     n_iters = int(num_iters)
+    dtype = points.dtype
+    w = _point_weights(points, weights)
+    if standardize:
+        mean, scale = _standardizer(points, w)
+    else:
+        mean, scale = jnp.zeros(points.shape[1:], dtype), jnp.ones(points.shape[1:], dtype)
+    z = (points - mean) / scale
+    ridge = EM_RIDGE / scale ** 2
+    # log-density change of the map: log N(x) = log N(z) - sum log s
+    log_jac = jnp.sum(w) * jnp.sum(jnp.log(scale))
+    g_in = GMM((gmm_init.mu - mean) / scale, gmm_init.sigma / (scale[:, None] * scale[None, :]), gmm_init.logmass)
+
+    def to_raw(g):
+        return GMM(g.mu * scale + mean, g.sigma * (scale[:, None] * scale[None, :]), g.logmass)
 
     if not early_stop:
         def body(g, _):
-            return em_step(g, points, weights)
+            g, ll = em_step(g, z, weights, ridge)
+            return g, ll - log_jac
 
-        return jax.lax.scan(body, gmm_init, None, length=n_iters)
+        g, hist = jax.lax.scan(body, g_in, None, length=n_iters)
+        return to_raw(g), hist
 
-    dtype = points.dtype
     hist0 = jnp.zeros((n_iters,), dtype)
 
     def cond(carry):
@@ -227,18 +267,19 @@ def fit(points: Array, gmm_init: GMM, num_iters: int,
 
     def body(carry):
         i, g, prev, _, hist = carry
-        new, ll = em_step(g, points, weights)
+        new, ll = em_step(g, z, weights, ridge)
+        ll = ll - log_jac
         stop = (ll < prev) | (jnp.abs(ll - prev) < CONVERGENCE_TOL * prev)
         hist = hist.at[i].set(ll)
         g = jax.tree.map(lambda a, b: jnp.where(stop, a, b), g, new)
         prev = jnp.where(stop, prev, ll)
         return i + 1, g, prev, stop, hist
 
-    init = (jnp.zeros((), jnp.int32), gmm_init, jnp.asarray(-jnp.inf, dtype), jnp.zeros((), bool), hist0)
+    init = (jnp.zeros((), jnp.int32), g_in, jnp.asarray(-jnp.inf, dtype), jnp.zeros((), bool), hist0)
     i, g, _, _, hist = jax.lax.while_loop(cond, body, init)
     # entries after the stop: the last computed log-likelihood
     idx = jnp.minimum(jnp.arange(n_iters), jnp.maximum(i - 1, 0))
-    return g, hist[idx]
+    return to_raw(g), hist[idx]
 
 
 def cluster_weights(gmm: GMM, points: Array) -> Array:
