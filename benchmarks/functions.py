@@ -163,7 +163,8 @@ def build_inputs(case: Case, key, sample_backend: str) -> Dict[str, Any]:
     K = algo.num_clusters
     keys = jax.random.split(jax.random.fold_in(key, 2), case.M)
     fresh = jax.jit(jax.vmap(lambda k, x, u: dyn_lib.update_prior(None, k, x, u, K, cfg.dyn_em_iters, cap,
-                                                                      early_stop=cfg.dyn_em_early_stop, standardize=cfg.dyn_em_standardize)))
+                                                                      early_stop=cfg.dyn_em_early_stop,
+                                                                      standardize=cfg.dyn_em_standardize)))
     prior0 = jax.block_until_ready(fresh(keys, prev.x, prev.u))
     return dict(task=task, cfg=cfg, algo=algo, state=state, init_traj=init_traj, prev=prev, new=new,
                 prior0=prior0, keys=keys, K=K, cap=cap, sample_s=t_sample)
@@ -197,7 +198,8 @@ def run_case(case: Case, args, log) -> Dict[str, Any]:
 
     # -- gmm: warm EM on a full buffer
     gmm_fn = jax.jit(jax.vmap(lambda p, k, x, u: dyn_lib.update_prior(p, k, x, u, K, cfg.dyn_em_iters,
-                                                                      early_stop=cfg.dyn_em_early_stop, standardize=cfg.dyn_em_standardize)))
+                                                                      early_stop=cfg.dyn_em_early_stop,
+                                                                      standardize=cfg.dyn_em_standardize)))
     jt = tj(gmm_fn, inp["prior0"], inp["keys"], new.x, new.u)
     prior1 = jt["out"]
     nt, np_priors, em_iters_np = None, None, None
@@ -318,7 +320,8 @@ def run_case(case: Case, args, log) -> Dict[str, Any]:
 
     def fused(prior, keys, x, u, obs, pol, var, ref_init, quad_, bound_, eta_):
         pr = jax.vmap(lambda p, k, xx, uu: dyn_lib.update_prior(p, k, xx, uu, K, cfg.dyn_em_iters,
-                                                            early_stop=cfg.dyn_em_early_stop, standardize=cfg.dyn_em_standardize))(prior, keys, x, u)
+                                                            early_stop=cfg.dyn_em_early_stop,
+                                                            standardize=cfg.dyn_em_standardize))(prior, keys, x, u)
         dyn = jax.vmap(lambda xx, uu, p: dyn_lib.fit(xx, uu, p, cfg.dyn_regularization))(x, u, pr)
         ref = algo.linearize(pol, var, Trajectories(x, u, obs, None)) if algo.uses_net else ref_init
         return jax.vmap(lambda d, q, r, b, e: lqg.solve_with_info(d, q, r, b, e, cfg.entropy_weight, cfg.min_eta,
