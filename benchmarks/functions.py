@@ -142,10 +142,14 @@ def np_policy_mean(policy: networks.PolicyParams, obs: np.ndarray) -> np.ndarray
     return h @ net["out"]["kernel"] + net["out"]["bias"]
 
 
-def build_inputs(case: Case, key, sample_backend: str) -> Dict[str, Any]:
-    """Trajectories, a full-buffer prior, the cost model, a distilled network: the steady-state inputs."""
+def build_inputs(case: Case, key, sample_backend: str, em_early_stop: bool = False,
+                 em_standardize: bool = False) -> Dict[str, Any]:
+    """Trajectories, a full-buffer prior, the cost model, a distilled network: the steady-state inputs.
+    em_early_stop / em_standardize: switch those EM options on (``MDGPSConfig.dyn_em_*``)."""
     task = envs.make(case.task)
-    cfg = dataclasses.replace(case.cfg, num_samples=case.N, backend=sample_backend)
+    cfg = dataclasses.replace(case.cfg, num_samples=case.N, backend=sample_backend,
+                              dyn_em_early_stop=case.cfg.dyn_em_early_stop or em_early_stop,
+                              dyn_em_standardize=case.cfg.dyn_em_standardize or em_standardize)
     algo = mdgps.MDGPS(task, case.params, cfg)
     state = algo.init(key)
     cap = cfg.dyn_max_samples
@@ -173,7 +177,7 @@ def build_inputs(case: Case, key, sample_backend: str) -> Dict[str, Any]:
 # ---------------------------------------------------------------------- one case
 def run_case(case: Case, args, log) -> Dict[str, Any]:
     key = jax.random.PRNGKey(0)
-    inp = build_inputs(case, key, args.sample_backend)
+    inp = build_inputs(case, key, args.sample_backend, args.em_early_stop, args.em_standardize)
     task, cfg, algo, new = inp["task"], inp["cfg"], inp["algo"], inp["new"]
     K, cap, M, N, T = inp["K"], inp["cap"], case.M, case.N, task.T
     rows: List[Dict[str, Any]] = []
@@ -458,6 +462,10 @@ def main(argv=None):
     common.add_common_args(ap, DEFAULT_OUT, DEFAULT_TASKS)
     ap.add_argument("--ioc-steps", type=int, default=1000, help="Adam steps of the timed ioc_update")
     ap.add_argument("--no-numpy", action="store_true", help="skip the NumPy baselines")
+    ap.add_argument("--em-early-stop", action="store_true",
+                    help="GMM EM with the reference's stopping rule (MDGPSConfig.dyn_em_early_stop)")
+    ap.add_argument("--em-standardize", action="store_true",
+                    help="GMM EM on standardised points (MDGPSConfig.dyn_em_standardize)")
     ap.add_argument("--sample-backend", default="native", choices=rollout.BACKENDS,
                     help="backend that samples the input trajectories (not timed)")
     args = ap.parse_args(argv)
