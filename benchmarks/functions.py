@@ -13,7 +13,7 @@ controllers (the timed S-step's output).
 
 JAX functions, each ``jax.jit`` of a ``jax.vmap`` over the M conditions where MDGPS vmaps it:
 
-  gmm          dynamics.update_prior, warm start, full buffer (EM over all buffered points: the config's
+  gmm          dynamics.update_prior (MDGPS.update_prior), warm start, full buffer (EM over all buffered points: the config's
                number of iterations, or at most that many with ``dyn_em_early_stop=True``, the
                reference's stopping rule);
   dynamics     dynamics.fit with that prior;
@@ -166,9 +166,7 @@ def build_inputs(case: Case, key, sample_backend: str, em_early_stop: bool = Fal
                        jax.tree.map(lambda v: v[:, cap:], traj_all.obs), None)
     K = algo.num_clusters
     keys = jax.random.split(jax.random.fold_in(key, 2), case.M)
-    fresh = jax.jit(jax.vmap(lambda k, x, u: dyn_lib.update_prior(None, k, x, u, K, cfg.dyn_em_iters, cap,
-                                                                      early_stop=cfg.dyn_em_early_stop,
-                                                                      standardize=cfg.dyn_em_standardize)))
+    fresh = jax.jit(jax.vmap(lambda k, x, u: algo.update_prior(None, k, x, u)))
     prior0 = jax.block_until_ready(fresh(keys, prev.x, prev.u))
     return dict(task=task, cfg=cfg, algo=algo, state=state, init_traj=init_traj, prev=prev, new=new,
                 prior0=prior0, keys=keys, K=K, cap=cap, sample_s=t_sample)
@@ -201,9 +199,7 @@ def run_case(case: Case, args, log) -> Dict[str, Any]:
     prev_np_x, prev_np_u = f64(inp["prev"].x), f64(inp["prev"].u)
 
     # -- gmm: warm EM on a full buffer
-    gmm_fn = jax.jit(jax.vmap(lambda p, k, x, u: dyn_lib.update_prior(p, k, x, u, K, cfg.dyn_em_iters,
-                                                                      early_stop=cfg.dyn_em_early_stop,
-                                                                      standardize=cfg.dyn_em_standardize)))
+    gmm_fn = jax.jit(jax.vmap(algo.update_prior))
     jt = tj(gmm_fn, inp["prior0"], inp["keys"], new.x, new.u)
     prior1 = jt["out"]
     nt, np_priors, em_iters_np = None, None, None
@@ -323,9 +319,7 @@ def run_case(case: Case, args, log) -> Dict[str, Any]:
     np_sum = sum(by[p]["numpy"]["run_s"] for p in present) if np_on and all(by[p]["numpy"] for p in present) else None
 
     def fused(prior, keys, x, u, obs, pol, var, ref_init, quad_, bound_, eta_):
-        pr = jax.vmap(lambda p, k, xx, uu: dyn_lib.update_prior(p, k, xx, uu, K, cfg.dyn_em_iters,
-                                                            early_stop=cfg.dyn_em_early_stop,
-                                                            standardize=cfg.dyn_em_standardize))(prior, keys, x, u)
+        pr = jax.vmap(algo.update_prior)(prior, keys, x, u)
         dyn = jax.vmap(lambda xx, uu, p: dyn_lib.fit(xx, uu, p, cfg.dyn_regularization))(x, u, pr)
         ref = algo.linearize(pol, var, Trajectories(x, u, obs, None)) if algo.uses_net else ref_init
         return jax.vmap(lambda d, q, r, b, e: lqg.solve_with_info(d, q, r, b, e, cfg.entropy_weight, cfg.min_eta,

@@ -112,10 +112,7 @@ def mdgps_stages(algo: mdgps.MDGPS, pstate: mdgps.MDGPSState, cost_params, prev_
 
     _, traj = rec("sample", stage(algo.sample, pstate, repeats=repeats))
     keys = jax.random.split(jax.random.PRNGKey(7), M)
-    prior = rec("gmm", stage(jax.vmap(lambda p, k, x, u: dyn_lib.update_prior(p, k, x, u, algo.num_clusters,
-                                                                             c.dyn_em_iters,
-                                                                             early_stop=c.dyn_em_early_stop,
-                                                                             standardize=c.dyn_em_standardize)),
+    prior = rec("gmm", stage(jax.vmap(algo.update_prior),
                              pstate.dyn_prior, keys, traj.x, traj.u, repeats=repeats))
     dynamics = rec("dynamics", stage(jax.vmap(lambda x, u, p: dyn_lib.fit(x, u, p, c.dyn_regularization)),
                                      traj.x, traj.u, prior, repeats=repeats))

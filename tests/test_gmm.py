@@ -207,7 +207,8 @@ def test_early_stop_follows_the_reference_rule():
         n = _reference_stop(np.asarray(full_hist), 40)
         g, hist = _fit_stop(x, g0)
         hist = np.asarray(hist)
-        np.testing.assert_array_equal(hist[:n + 1 if n < 40 else 40], np.asarray(full_hist)[:n + 1 if n < 40 else 40])
+        computed = min(n + 1, 40)  # E-steps run: the kept M-steps, plus the one that stopped
+        np.testing.assert_array_equal(hist[:computed], np.asarray(full_hist)[:computed])
         assert np.all(hist[n:] == hist[min(n, 39)])  # after the stop: the last value repeated
         want = fixed_fit(x, g0, n)[0] if n > 0 else g0
         for a, b in zip(jax.tree.leaves(g), jax.tree.leaves(want)):

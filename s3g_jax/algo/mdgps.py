@@ -216,6 +216,14 @@ class MDGPS:
         self.iteration = jax.jit(self._iteration)
 
     # ------------------------------------------------------------------ init
+    def update_prior(self, prior, key: Array, x: Array, u: Array, fresh=None) -> dyn_lib.DynamicsPrior:
+        """``dynamics.update_prior`` of one condition with this config's GMM settings (clusters, EM
+        iterations and options; a ``prior`` of None gets a buffer of ``dyn_max_samples``).
+        x: [N, T, dX]; u: [N, T, dU]; fresh: as in ``dynamics.update_prior``."""
+        c = self.config
+        return dyn_lib.update_prior(prior, key, x, u, self.num_clusters, c.dyn_em_iters, c.dyn_max_samples,
+                                    fresh=fresh, early_stop=c.dyn_em_early_stop, standardize=c.dyn_em_standardize)
+
     def initial_state_vectors(self) -> Array:
         """x_0 of every condition, [M, dX]."""
         keys = jax.random.split(jax.random.PRNGKey(0), self.M)
@@ -242,9 +250,8 @@ class MDGPS:
         T, dX, dU = task.T, task.dX, task.dU
         x_spec = jax.ShapeDtypeStruct((c.num_samples, T, dX), jnp.float32)
         u_spec = jax.ShapeDtypeStruct((c.num_samples, T, dU), jnp.float32)
-        prior_spec = jax.eval_shape(
-            lambda k, x, u: dyn_lib.update_prior(None, k, x, u, self.num_clusters, c.dyn_em_iters,
-                                                 c.dyn_max_samples), jax.random.PRNGKey(0), x_spec, u_spec)
+        prior_spec = jax.eval_shape(lambda k, x, u: self.update_prior(None, k, x, u),
+                                    jax.random.PRNGKey(0), x_spec, u_spec)
         prior = jax.tree.map(lambda s: jnp.zeros((M,) + s.shape, s.dtype), prior_spec)
         dynamics = LinearDynamics(jnp.zeros((M, T, dX, dX + dU)), jnp.zeros((M, T, dX)),
                                   jnp.tile(jnp.eye(dX), (M, T, 1, 1)), jnp.zeros((M, dX)), jnp.tile(jnp.eye(dX), (M, 1, 1)))
@@ -419,9 +426,7 @@ class MDGPS:
 
         # (one code path with a traced "fresh" flag, not lax.cond: under vmap over seeds the flag is
         # batched and a cond would run both EM fits)
-        dyn_prior = jax.vmap(lambda p, k, x, u: dyn_lib.update_prior(p, k, x, u, self.num_clusters, c.dyn_em_iters,
-                                                                     fresh=first, early_stop=c.dyn_em_early_stop,
-                                                                     standardize=c.dyn_em_standardize))(
+        dyn_prior = jax.vmap(lambda p, k, x, u: self.update_prior(p, k, x, u, fresh=first))(
             state.dyn_prior, prior_keys, traj.x, traj.u)
         dynamics = jax.vmap(lambda x, u, p: dyn_lib.fit(x, u, p, c.dyn_regularization))(traj.x, traj.u, dyn_prior)
 

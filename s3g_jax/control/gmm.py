@@ -237,26 +237,27 @@ def fit(points: Array, gmm_init: GMM, num_iters: int,
     chex.assert_shape(gmm_init.mu, (None, points.shape[1]))
     n_iters = int(num_iters)
     dtype = points.dtype
-    w = _point_weights(points, weights)
     if standardize:
+        w = _point_weights(points, weights)
         mean, scale = _standardizer(points, w)
-    else:
-        mean, scale = jnp.zeros(points.shape[1:], dtype), jnp.ones(points.shape[1:], dtype)
-    z = (points - mean) / scale
-    ridge = EM_RIDGE / scale ** 2
-    # log-density change of the map: log N(x) = log N(z) - sum log s
-    log_jac = jnp.sum(w) * jnp.sum(jnp.log(scale))
-    g_in = GMM((gmm_init.mu - mean) / scale, gmm_init.sigma / (scale[:, None] * scale[None, :]), gmm_init.logmass)
+        outer = scale[:, None] * scale[None, :]
+        z, ridge = (points - mean) / scale, EM_RIDGE / scale ** 2
+        # log-density change of the map: log N(x) = log N(z) - sum log s
+        log_jac = jnp.sum(w) * jnp.sum(jnp.log(scale))
+        g_in = GMM((gmm_init.mu - mean) / scale, gmm_init.sigma / outer, gmm_init.logmass)
 
-    def to_raw(g):
-        return GMM(g.mu * scale + mean, g.sigma * (scale[:, None] * scale[None, :]), g.logmass)
+        def to_raw(g):
+            return GMM(g.mu * scale + mean, g.sigma * outer, g.logmass)
+    else:
+        z, ridge, log_jac, g_in, to_raw = points, EM_RIDGE, 0.0, gmm_init, lambda g: g
+
+    def step(g):
+        """(next mixture, raw-space log-likelihood of ``g``)"""
+        new, ll = em_step(g, z, weights, ridge)
+        return new, ll - log_jac
 
     if not early_stop:
-        def body(g, _):
-            g, ll = em_step(g, z, weights, ridge)
-            return g, ll - log_jac
-
-        g, hist = jax.lax.scan(body, g_in, None, length=n_iters)
+        g, hist = jax.lax.scan(lambda g, _: step(g), g_in, None, length=n_iters)
         return to_raw(g), hist
 
     hist0 = jnp.zeros((n_iters,), dtype)
@@ -267,8 +268,7 @@ def fit(points: Array, gmm_init: GMM, num_iters: int,
 
     def body(carry):
         i, g, prev, _, hist = carry
-        new, ll = em_step(g, z, weights, ridge)
-        ll = ll - log_jac
+        new, ll = step(g)
         stop = (ll < prev) | (jnp.abs(ll - prev) < CONVERGENCE_TOL * prev)
         hist = hist.at[i].set(ll)
         g = jax.tree.map(lambda a, b: jnp.where(stop, a, b), g, new)
