@@ -74,9 +74,10 @@ def _regularize(sigma: Array, ridge) -> Array:
     sigma = _sym(sigma)
     trace = jnp.trace(sigma, axis1=-2, axis2=-1)
     jitter = FLOAT_JITTER * jnp.finfo(sigma.dtype).eps * jnp.abs(trace)
-    eye = jnp.eye(d, dtype=sigma.dtype)
-    ridge = jnp.broadcast_to(jnp.asarray(ridge, sigma.dtype), (d,))
-    return sigma + jitter[..., None, None] * eye + ridge * eye
+    # (ridge + jitter) summed first, then put on the diagonal: for a scalar ridge these are the
+    # bits of the earlier scalar-only form, so training runs repeat exactly
+    diag = jnp.asarray(ridge, sigma.dtype) + jitter[..., None]  # [..., D]
+    return sigma + diag[..., :, None] * jnp.eye(d, dtype=sigma.dtype)
 
 
 def _safe_cholesky(sigma: Array) -> Array:
