@@ -185,16 +185,66 @@ def _job(task_name, seeds, m, runs_dir, quick, backend, progress, cache_dir):
     return evs, time.perf_counter() - t0
 
 
-# Methods that build on an RL run, started longest first (S3G's reward update is the most work).
+# Methods that build on an RL run, longest first where no durations are known (S3G's reward
+# update is the most work).
 _ORDER = ("s3g", "s3g_uniform", "oracle", "regression")
 
 
+def work_proxy(task_name, m, num_seeds, quick=False, backend=None):
+    """A relative size of the job (task, m) for ``num_seeds`` seeds, from its config: simulated
+    steps (iterations x samples x MDPs x T) plus, for S3G, the reward update's trajectory steps
+    (iterations x IOC steps x minibatch trajectories x T). Only its order between jobs matters."""
+    config = task_config(task_name, quick, backend)
+    method = _method_of(m)
+    part = config.part(method)
+    task = envs.make(task_name)
+    mdps = envs.num_mdps(task.labeled() if method == "rl" else task.unlabeled())
+    work = part.iterations * part.num_samples * mdps * task.T
+    if method == "s3g":
+        ioc = config.ioc
+        work += part.iterations * ioc.iterations * (ioc.demo_batch_size + ioc.sample_batch_size) * task.T
+    return float(work * num_seeds)
+
+
+def previous_durations(path):
+    """{(task, method): seconds per seed} from the job timeline of an earlier table1.json at
+    ``path`` (written by a parallel run), or {} when there is none."""
+    try:
+        with open(path) as f:
+            timeline = json.load(f).get("jobs_timeline") or []
+    except (OSError, ValueError):
+        return {}
+    out = {}
+    for j in timeline:
+        out[j["task"], j["method"]] = float(j["job_s"]) / max(1, len(j["seeds"]))
+    return out
+
+
+def job_estimates(tasks, groups, methods, durations, quick=False, backend=None):
+    """{(task, group, method): estimated duration} of every job: from ``durations`` (seconds per
+    seed, e.g. ``previous_durations``) where they cover every (task, method), else the
+    ``work_proxy`` of each job (one unit for all, so the two are never mixed)."""
+    keys = [(t, tuple(g), m) for t in tasks for g in groups[t] for m in methods]
+    if all((t, m) in durations for t, _, m in keys):
+        return {(t, g, m): durations[t, m] * len(g) for t, g, m in keys}
+    proxy = {}
+    for t, g, m in keys:
+        if (t, len(g), m) not in proxy:
+            proxy[t, len(g), m] = work_proxy(t, m, len(g), quick, backend)
+    return {(t, g, m): proxy[t, len(g), m] for t, g, m in keys}
+
+
 def run_parallel(tasks, seeds, methods, runs_dir, jobs, quick=False, progress=True, backend=None, executor=None,
-                 on_update=None, timeline=None, batch_seeds=False):
+                 on_update=None, timeline=None, batch_seeds=False, durations=None):
     """Every (task, seed, method) of the table as a job in a pool of ``jobs`` worker processes.
 
-    The RL runs start first; each (task, seed)'s other methods are queued as soon as its RL
-    run is done (they load it from its run directory). Each job is exactly the sequential
+    Each (task, seed)'s methods other than RL become ready when its RL run is done (they load
+    it from its run directory). At most ``jobs`` jobs are submitted at a time, and a free
+    worker takes the ready job with the longest chain of estimated work ahead of it (an RL
+    job: its own estimate plus that of its longest dependent; ``job_estimates`` from
+    ``durations``, {(task, method): seconds per seed}, else from the configs): the critical
+    path (the cheetah's RL run, then its S3G run) starts first instead of queueing behind
+    shorter jobs. Each job is exactly the sequential
     run's training of that method and seed, so the results are the same (up to the float32
     reductions of a different machine load: none on one CPU). With ``batch_seeds`` a job is
     (task, method) with all seeds in one compiled program (``train.train_seeds``): a third of
@@ -205,8 +255,8 @@ def run_parallel(tasks, seeds, methods, runs_dir, jobs, quick=False, progress=Tr
 
     ``executor``: a ``concurrent.futures`` executor to use instead of the process pool.
     ``on_update(results)``: called with the results so far after every finished job.
-    ``timeline``: a list to which every finished job appends {task, seeds, method, queued_s,
-    done_s (seconds since the start), job_s (its own wall time)}.
+    ``timeline``: a list to which every finished job appends {task, seeds, method, queued_s
+    (when it was submitted), done_s (seconds since the start), job_s (its own wall time)}.
     Returns ``{task: (config, {method: [eval per seed]}, {method: seconds summed over jobs})}``;
     raises ``RuntimeError`` naming the failed jobs after the others have finished.
     """
@@ -234,18 +284,27 @@ def run_parallel(tasks, seeds, methods, runs_dir, jobs, quick=False, progress=Tr
                 out[t] = (task_config(t, quick, backend), results, times[t])
         return out
 
-    def submit(t, group, m):
-        fut = executor.submit(_job, t, list(group), m, runs_dir, quick, backend, progress, cache_dir)
-        pending[fut] = (t, group, m)
-        started[t, group, m] = time.perf_counter() - t_start
+    estimate = job_estimates(tasks, groups, methods, durations or {}, quick, backend)
+    others = [m for m in methods if m != "rl"]
+
+    def chain(t, group, m):  # estimated work from the start of this job to the end of its dependents
+        after = max((estimate[t, tuple(group), m2] for m2 in others), default=0.0) if m == "rl" else 0.0
+        return estimate[t, tuple(group), m] + after
+
+    ready = [(t, tuple(group), "rl") for t in tasks for group in groups[t]]
+
+    def submit_ready():  # ties keep the table's order (tasks, seeds, then _ORDER)
+        while ready and len(pending) < jobs:
+            t, group, m = ready.pop(max(range(len(ready)), key=lambda i: (chain(*ready[i]), -i)))
+            fut = executor.submit(_job, t, list(group), m, runs_dir, quick, backend, progress, cache_dir)
+            pending[fut] = (t, group, m)
+            started[t, group, m] = time.perf_counter() - t_start
 
     def name(t, group, m):
         return f"{t} seed{'s' if len(group) > 1 else ''} {','.join(map(str, group))} {m}"
 
     try:
-        for t in tasks:
-            for group in groups[t]:
-                submit(t, group, "rl")
+        submit_ready()
         while pending:
             done, _ = cf.wait(pending, return_when=cf.FIRST_COMPLETED)
             for fut in done:
@@ -265,11 +324,11 @@ def run_parallel(tasks, seeds, methods, runs_dir, jobs, quick=False, progress=Tr
                 timeline.append({"task": t, "seeds": list(group), "method": m, "queued_s": started[t, group, m],
                                  "done_s": time.perf_counter() - t_start, "job_s": seconds})
                 if m == "rl":
-                    for m2 in sorted((x for x in methods if x != "rl"),
-                                     key=lambda x: _ORDER.index(x) if x in _ORDER else len(_ORDER)):
-                        submit(t, group, m2)
-                if on_update is not None:
-                    on_update(collected())
+                    ready.extend((t, group, m2) for m2 in sorted(
+                        others, key=lambda x: _ORDER.index(x) if x in _ORDER else len(_ORDER)))
+            submit_ready()
+            if on_update is not None:
+                on_update(collected())
     finally:
         if own:
             executor.shutdown(cancel_futures=True)
@@ -286,8 +345,13 @@ class JobsFailed(RuntimeError):
         self.results, self.failed = results, failed
 
 
-def write_outputs(all_results, out_dir, seeds, wall, jobs=1, echo=True, timeline=None, partial=False, plot=None):
-    """table1.md, table1.json and the Figure 3 plots of ``plot`` (a set of task names; None: every task)."""
+MEAN_METRIC = "each policy evaluated (its mean) in every MDP of the test sweep"
+
+
+def write_outputs(all_results, out_dir, seeds, wall, jobs=1, echo=True, timeline=None, partial=False, plot=None,
+                  metric=MEAN_METRIC, stem="table1", figure_stem="figure3"):
+    """``stem``.md, ``stem``.json and the Figure 3 plots of ``plot`` (a set of task names; None: every
+    task), ``figure_stem``_<task>.png; ``metric`` says in the table's text how success was measured."""
     os.makedirs(out_dir, exist_ok=True)
     cols = _columns({m for _, results, _ in all_results.values() for m in results if results[m]})
     rows = _header(cols)
@@ -302,26 +366,26 @@ def write_outputs(all_results, out_dir, seeds, wall, jobs=1, echo=True, timeline
                                      "per_seed": per_seed, "seeds": [r.get("seed") for r in results[m]]}
         rows.append(f"| {task_name} | " + " | ".join(_cells(task_name, cols, summary[task_name].get)) + " |")
         if plot is None or task_name in plot:
-            plot_figure3(task_name, config, results, os.path.join(out_dir, f"figure3_{task_name}.png"))
+            plot_figure3(task_name, config, results, os.path.join(out_dir, f"{figure_stem}_{task_name}.png"))
     text = [
         "# Table 1: success over each task's test sweep",
         "",
-        f"Mean ± standard deviation over {len(seeds)} training seeds ({', '.join(map(str, seeds))}); each policy "
-        "evaluated (its mean) in every MDP of the test sweep (a superset of the labeled and unlabeled "
-        "MDPs, paper 5.2); sample budgets as the paper's Table 2. The paper's numbers are beside ours.",
+        f"Mean ± standard deviation over {len(seeds)} training seeds ({', '.join(map(str, seeds))}); {metric} "
+        "(a superset of the labeled and unlabeled MDPs, paper 5.2); sample budgets as the paper's Table 2. "
+        "The paper's numbers are beside ours.",
         "",
         *rows,
         "",
         (f"{'Partial (the run goes on): wall time so far' if partial else 'Wall time of the whole run'}: "
          f"{wall / 60:.1f} min on {_machine()}"
          + (f", {jobs} jobs at a time." if jobs > 1 else ".") if wall is not None
-         else "Collected from finished run directories (`--collect`)."),
+         else "Built from finished run directories, without training (`--collect`, `--reevaluate`)."),
     ]
-    with open(os.path.join(out_dir, "table1.md"), "w") as f:
+    with open(os.path.join(out_dir, f"{stem}.md"), "w") as f:
         f.write("\n".join(text) + "\n")
-    with open(os.path.join(out_dir, "table1.json"), "w") as f:
+    with open(os.path.join(out_dir, f"{stem}.json"), "w") as f:
         doc = {"seeds": list(seeds), "summary": summary, "wall_seconds": wall, "jobs": jobs, "partial": partial,
-               "machine": _machine() if wall is not None else None}
+               "machine": _machine() if wall is not None else None, "metric": metric}
         if timeline is not None:
             doc["jobs_timeline"] = list(timeline)
         json.dump(doc, f, indent=1)
@@ -391,6 +455,8 @@ def main(tasks=None, seeds=3, out_dir="docs/results", methods=None, quick=False,
     if jobs > 1:  # the outputs are rewritten after every finished job
         timeline = []
         plotted = {}
+        # the job durations of the previous run in out_dir order the jobs (critical path first)
+        durations = {} if quick else previous_durations(os.path.join(out_dir, "table1.json"))
 
         def write(r, final=False):  # only the figures of tasks with new results are drawn again
             done = {t: sum(len(v) for v in results.values()) for t, (_, results, _) in r.items()}
@@ -401,7 +467,7 @@ def main(tasks=None, seeds=3, out_dir="docs/results", methods=None, quick=False,
 
         try:
             all_results = run_parallel(tasks, seeds, methods, runs_dir, jobs, quick, backend=backend, on_update=write,
-                                       timeline=timeline, batch_seeds=batch_seeds)
+                                       timeline=timeline, batch_seeds=batch_seeds, durations=durations)
         except JobsFailed as e:
             write(e.results, True)
             raise
@@ -413,28 +479,86 @@ def main(tasks=None, seeds=3, out_dir="docs/results", methods=None, quick=False,
         write_outputs(all_results, out_dir, seeds, time.perf_counter() - t0)
 
 
-def collect(runs_dir, out_dir, tasks=None):
-    """The table and Figure 3 from finished run directories (``RUNS/TASK/seedN/METHOD/eval.json``),
-    without training: every method with the seeds it has (a cell says when it has fewer seeds
-    than the task's RL policy)."""
-    all_results, seeds_seen = {}, set()
+def _finished_runs(runs_dir, tasks=None):
+    """{task: {method: [(seed, run directory)]}} of the runs under ``runs_dir`` that hold an
+    eval.json (``RUNS/TASK/seedN/METHOD/``)."""
+    found = {}
     for task_name in tasks or experiments.TASKS:
         tdir = os.path.join(runs_dir, task_name)
         if not os.path.isdir(tdir):
             continue
-        results = {}
-        for sd in sorted(os.listdir(tdir)):
-            if not sd.startswith("seed"):
+        for sd in sorted(os.listdir(tdir), key=lambda d: (len(d), d)):
+            if not sd.startswith("seed") or not sd[4:].isdigit():
                 continue
             for m in _columns(set(VARIANTS)):
                 if os.path.exists(_eval_path(os.path.join(tdir, sd), m)):
-                    results.setdefault(m, []).append(_read_eval(os.path.join(tdir, sd), m, int(sd[4:])))
-                    seeds_seen.add(int(sd[4:]))
-        if results:
-            all_results[task_name] = (experiments.get(task_name), results, {})
-    if not all_results:
-        raise SystemExit(f"no finished runs under {runs_dir}")
-    write_outputs(all_results, out_dir, sorted(seeds_seen), None)
+                    found.setdefault(task_name, {}).setdefault(m, []).append((int(sd[4:]), os.path.join(tdir, sd)))
+    if not found:
+        raise SystemExit(f"no finished runs under {runs_dir} (expected RUNS/TASK/seedN/METHOD/eval.json)")
+    return found
+
+
+def collect(runs_dir, out_dir, tasks=None):
+    """The table and Figure 3 from finished run directories (``RUNS/TASK/seedN/METHOD/eval.json``),
+    without training: every method with the seeds it has (a cell says when it has fewer seeds
+    than the task's RL policy)."""
+    found = _finished_runs(runs_dir, tasks)
+    all_results = {t: (experiments.get(t), {m: [_read_eval(base, m, seed) for seed, base in runs]
+                                            for m, runs in by_m.items()}, {})
+                   for t, by_m in found.items()}
+    seeds = sorted({seed for by_m in found.values() for runs in by_m.values() for seed, _ in runs})
+    write_outputs(all_results, out_dir, seeds, None)
+
+
+TRIALS_FILE = "eval_trials.json"
+
+
+def _trial_eval(run_dir, num_trials, rollouts_per_trial):
+    """The original's evaluation protocol (``evaluate.trial_success``) of a finished run's policy in
+    its task's test sweep, cached in RUN/eval_trials.json (recomputed when the protocol differs)."""
+    path = os.path.join(run_dir, TRIALS_FILE)
+    want = {"num_trials": num_trials, "rollouts_per_trial": list(rollouts_per_trial)}
+    if os.path.exists(path):
+        with open(path) as f:
+            doc = json.load(f)
+        if {k: doc.get(k) for k in want} == want:
+            return doc
+    result = train.load_run(run_dir)
+    if result.iterations_done < result.trainer.iterations:
+        raise SystemExit(f"{run_dir}: not finished ({result.iterations_done} of {result.trainer.iterations} "
+                         f"iterations); finish it first (s3g run --resume)")
+    part = result.trainer.config.part(result.method)
+    params = result.task.test_sweep()
+    fn = jax.jit(lambda pol, k: evaluate_lib.trial_success(result.task, params, pol, k, num_trials,
+                                                           tuple(rollouts_per_trial), part.backend,
+                                                           part.smooth_noise))
+    rates = fn(result.policy, jax.random.PRNGKey(20_000 + result.seed))
+    doc = {**want, "test": {str(n): np.asarray(v).tolist() for n, v in rates.items()},
+           "test_values": np.asarray(result.task.plot_value(params)).tolist()}
+    with open(path, "w") as f:
+        json.dump(doc, f, indent=1)
+    return doc
+
+
+def reevaluate(runs_dir, out_dir, tasks=None, num_trials=20, rollouts_per_trial=(1, 5)):
+    """Every finished run under ``runs_dir`` evaluated again by the original's protocol: in each test
+    MDP, ``num_trials`` trials, a trial a success if any of its N noisy rollouts succeeds, for each N
+    of ``rollouts_per_trial``; one table (table1_trialsN.md/json) and Figure 3 set per N."""
+    found = _finished_runs(runs_dir, tasks)
+    docs = {t: {m: [(seed, _trial_eval(base_m, num_trials, rollouts_per_trial))
+                    for seed, base_m in ((s, os.path.join(b, m)) for s, b in runs)]
+                for m, runs in by_m.items()} for t, by_m in found.items()}
+    seeds = sorted({seed for by_m in found.values() for runs in by_m.values() for seed, _ in runs})
+    for n in rollouts_per_trial:
+        all_results = {t: (experiments.get(t), {m: [{"test": d["test"][str(n)], "test_values": d["test_values"],
+                                                     "seed": seed} for seed, d in runs]
+                                                for m, runs in by_m.items()}, {})
+                       for t, by_m in docs.items()}
+        metric = (f"each policy evaluated by the original's protocol in every MDP of the test sweep: {num_trials} "
+                  f"trials, a trial a success if any of its {n} noisy rollout{'s' if n > 1 else ''} "
+                  f"succeed{'s' if n == 1 else ''}")
+        write_outputs(all_results, out_dir, seeds, None, metric=metric, stem=f"table1_trials{n}",
+                      figure_stem=f"figure3_trials{n}")
 
 
 def merge(paths, out_dir):
@@ -484,12 +608,25 @@ if __name__ == "__main__":
                         "the other, see seed_groups); default: one seed after the other")
     p.add_argument("--merge", nargs="*", help="join these table1.json files into --out instead of running")
     p.add_argument("--collect", metavar="RUNS", help="build the table from the finished runs in RUNS, no training")
+    p.add_argument("--reevaluate", metavar="RUNS",
+                   help="evaluate the finished runs in RUNS again by the original's protocol (--trials trials "
+                        "per test MDP, a trial a success if any of its N noisy rollouts succeeds, N from "
+                        "--rollouts-per-trial): table1_trialsN.md/json and figure3_trialsN_<task>.png in --out")
+    p.add_argument("--trials", type=int, default=20, help="trials per test MDP of --reevaluate (default 20)")
+    p.add_argument("--rollouts-per-trial", type=int, nargs="+", default=[1, 5],
+                   help="the N of --reevaluate, one table each (default 1 5)")
     a = p.parse_args()
     if a.merge:
         merge(a.merge, a.out)
         raise SystemExit(0)
     if a.collect:
         collect(a.collect, a.out, a.tasks)
+        raise SystemExit(0)
+    if a.reevaluate:
+        from s3g_jax import cache
+
+        cache.enable()
+        reevaluate(a.reevaluate, a.out, a.tasks, a.trials, tuple(a.rollouts_per_trial))
         raise SystemExit(0)
     from s3g_jax import cache
 

@@ -81,3 +81,39 @@ def test_broadcast_controllers():
 
     same = lg(5)
     assert evaluate.broadcast_controllers(same, 5) is same
+
+
+def test_any_of_n_matches_a_loop():
+    rng = np.random.default_rng(1)
+    ok = rng.random((5, 12)) < 0.3
+    for n in (1, 2, 3, 4, 6, 12):
+        expected = [np.mean([ok[m, j * n:(j + 1) * n].any() for j in range(12 // n)]) for m in range(5)]
+        got = jax.jit(evaluate.any_of_n, static_argnums=1)(ok, n)
+        np.testing.assert_allclose(np.asarray(got), expected, rtol=0, atol=1e-7)
+    with pytest.raises(ValueError, match="n=5"):
+        evaluate.any_of_n(ok, 5)
+    with pytest.raises(ValueError, match="n=0"):
+        evaluate.any_of_n(ok, 0)
+
+
+def test_trial_success_is_the_original_protocol_on_the_same_rollouts(task):
+    """The original's protocol (trials, a trial a success if any of its n noisy rollouts is), from
+    the same per-rollout outcomes that give ``success_rate``: n = 1 is the success fraction of each
+    trial's first rollout, larger n never lower, and every value a direct count."""
+    params = task.test_sweep()
+    single = pd_controller(task)
+    key = jax.random.PRNGKey(3)  # the rollouts of test_success_rate_matches_direct_count
+    trials, ns = 4, (1, 2)
+    got = jax.jit(lambda p, pol, k: evaluate.trial_success(task, p, pol, k, trials, ns))(params, single, key)
+    ok = np.asarray(jax.jit(lambda p, pol, k: evaluate.rollout_success(task, p, pol, k, NUM_ROLLOUTS))(
+        params, single, key))
+    assert ok.shape == (int(params["height"].shape[0]), NUM_ROLLOUTS)
+    per_trial = ok.reshape(ok.shape[0], trials, 2)
+    np.testing.assert_array_equal(np.asarray(got[1]), per_trial[:, :, 0].mean(axis=1).astype(np.float32))
+    np.testing.assert_array_equal(np.asarray(got[2]), per_trial.any(axis=2).mean(axis=1).astype(np.float32))
+    assert np.all(np.asarray(got[2]) >= np.asarray(got[1]))
+    assert np.any(np.asarray(got[2]) > np.asarray(got[1])), "the noisy controller should differ between n"
+    rate = evaluate.success_rate(task, params, single, key, NUM_ROLLOUTS)
+    np.testing.assert_array_equal(np.asarray(rate), ok.mean(axis=1).astype(np.float32))
+    with pytest.raises(ValueError, match="must be >= 1"):
+        evaluate.trial_success(task, params, single, key, 0, ns)

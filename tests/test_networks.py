@@ -272,3 +272,21 @@ def test_conv2d_same_derivatives_as_convolutions_equal_lax():
             lambda xi, k: jnp.sum(jnp.tanh(f(xi[None], k, s))), argnums=(0, 1)), in_axes=(0, None)))
         for a, b in zip(per_example(new)(x, k), per_example(ref)(x, k)):
             np.testing.assert_allclose(a, b, **tol(b))
+
+
+def test_conv_policy_trunk_init_std():
+    """``trunk_init_std`` sets the conv layers' initial weight scale alone (the head keeps init_std);
+    None keeps init_std for both."""
+    img = jnp.zeros((64, 80, 3), jnp.uint8)
+    for trunk_std, want in ((None, 0.01), (0.03, 0.03)):
+        mod = networks.ConvPolicy(out_dim=2, trunk_init_std=trunk_std)
+        params = networks.init_policy(mod, jax.random.key(1), _conv_obs(img))
+        flat = jax.tree_util.tree_flatten_with_path(params)[0]
+        conv = [np.asarray(v) for p, v in flat if "conv" in jax.tree_util.keystr(p) and np.ndim(v) == 4]
+        dense = [np.asarray(v) for p, v in flat if "conv" not in jax.tree_util.keystr(p) and np.ndim(v) == 2
+                 and np.size(v) > 100]
+        assert len(conv) == 3 and dense
+        for k in conv:
+            assert abs(k.std() / want - 1) < 0.1, (trunk_std, k.std())
+        for w in dense:
+            assert abs(w.std() / 0.01 - 1) < 0.2, w.std()

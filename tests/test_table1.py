@@ -13,7 +13,7 @@ def _evals(runs, task, method):
         return json.load(f)
 
 
-def test_parallel_jobs_match_the_sequential_run_and_name_failed_jobs(tmp_path):
+def test_parallel_jobs_match_the_sequential_run_and_name_failed_jobs(tmp_path, monkeypatch):
     seq, par = str(tmp_path / "seq"), str(tmp_path / "par")
     table1.main(["reacher_mass"], [0], os.path.join(seq, "out"), ("s3g",), quick=True,
                 runs_dir=os.path.join(seq, "runs"), backend="native")
@@ -43,6 +43,25 @@ def test_parallel_jobs_match_the_sequential_run_and_name_failed_jobs(tmp_path):
     assert rl["method"] == "rl" and s3g["queued_s"] >= rl["done_s"] - 1e-6
     assert "2 jobs at a time" in open(os.path.join(par, "out", "table1.md")).read()
     assert os.path.getsize(os.path.join(par, "out", "figure3_reacher_mass.png")) > 0
+
+    # the finished runs evaluated again by the original's trial protocol, without training
+    table1.reevaluate(os.path.join(seq, "runs"), os.path.join(seq, "trials"), num_trials=2, rollouts_per_trial=(1, 2))
+    t1, t2 = (json.load(open(os.path.join(seq, "trials", f"table1_trials{n}.json"))) for n in (1, 2))
+    for m in ("rl", "s3g"):
+        d = json.load(open(os.path.join(seq, "runs", "reacher_mass", "seed0", m, table1.TRIALS_FILE)))
+        assert d["num_trials"] == 2 and d["rollouts_per_trial"] == [1, 2]
+        one, two = d["test"]["1"], d["test"]["2"]
+        assert len(one) == len(_evals(os.path.join(seq, "runs"), "reacher_mass", m)["test"])
+        assert all(v in (0.0, 0.5, 1.0) for v in one + two) and all(b >= a for a, b in zip(one, two))
+        assert t1["summary"]["reacher_mass"][m]["per_seed"] == pytest.approx([100 * sum(one) / len(one)])
+        assert t2["summary"]["reacher_mass"][m]["per_seed"] == pytest.approx([100 * sum(two) / len(two)])
+    assert "any of its 2 noisy rollouts" in open(os.path.join(seq, "trials", "table1_trials2.md")).read()
+    assert os.path.getsize(os.path.join(seq, "trials", "figure3_trials2_reacher_mass.png")) > 0
+    # a second call reads the stored evaluations (no run is loaded again)
+    def no_load(*a, **k):
+        raise AssertionError("load_run called although eval_trials.json matches")
+    monkeypatch.setattr(table1.train, "load_run", no_load)
+    table1.reevaluate(os.path.join(seq, "runs"), os.path.join(seq, "trials"), num_trials=2, rollouts_per_trial=(1, 2))
 
 
 def test_bad_jobs_value():
@@ -91,6 +110,32 @@ def test_batched_jobs_group_the_seeds(tmp_path, monkeypatch):
     ex = _RecordingExecutor()
     table1.run_parallel(["obstacle"], [0, 1], ("rl", "s3g"), str(tmp_path), 2, executor=ex)
     assert sorted(ex.jobs) == sorted(("obstacle", (s,), m) for s in (0, 1) for m in ("rl", "s3g"))
+
+
+def test_jobs_start_on_the_critical_path_first(tmp_path):
+    """A free worker takes the ready job with the longest estimated chain ahead of it: the RL run
+    whose dependents are longest first, then its longest dependent, before the shorter jobs that
+    were ready earlier."""
+    per_seed = {("obstacle", "rl"): 10.0, ("obstacle", "s3g"): 80.0, ("obstacle", "oracle"): 5.0,
+                ("cheetah_jump", "rl"): 30.0, ("cheetah_jump", "s3g"): 300.0, ("cheetah_jump", "oracle"): 20.0}
+    ex = _RecordingExecutor()
+    table1.run_parallel(["obstacle", "cheetah_jump"], [0], ("rl", "s3g", "oracle"), str(tmp_path), 1,
+                        executor=ex, durations=per_seed)
+    assert [(t, m) for t, _, m in ex.jobs] == [
+        ("cheetah_jump", "rl"), ("cheetah_jump", "s3g"), ("obstacle", "rl"), ("obstacle", "s3g"),
+        ("cheetah_jump", "oracle"), ("obstacle", "oracle")]
+    # without durations for every job the configs' work estimates order them: the cheetah's S3G
+    # (T = 200, 2000 reward steps on 20 trajectories per iteration) is the longest job here too
+    est = table1.job_estimates(["obstacle", "cheetah_jump", "reacher_mass"], {t: [(0, 1, 2)] for t in
+                               ("obstacle", "cheetah_jump", "reacher_mass")}, ("rl", "s3g"), {})
+    assert max(est, key=est.get) == ("cheetah_jump", (0, 1, 2), "s3g")
+    assert est["reacher_mass", (0, 1, 2), "s3g"] > est["reacher_mass", (0, 1, 2), "rl"]
+    # the previous run's timeline gives seconds per seed
+    path = tmp_path / "table1.json"
+    path.write_text(json.dumps({"jobs_timeline": [{"task": "obstacle", "seeds": [0, 1, 2], "method": "s3g",
+                                                   "queued_s": 0.0, "done_s": 1.0, "job_s": 90.0}]}))
+    assert table1.previous_durations(str(path)) == {("obstacle", "s3g"): 30.0}
+    assert table1.previous_durations(str(tmp_path / "missing.json")) == {}
 
 
 def test_batched_seeds_table(tmp_path):

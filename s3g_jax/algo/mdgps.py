@@ -95,6 +95,7 @@ class MDGPSConfig:
     sample_on_policy: bool = True
     linearization: str = "jacobian"
     freeze_conv: bool = False  # image policy: S-steps train the fully connected layers only
+    conv_init_std: float = 0.01  # image policy: std of the conv layers' initial weights (the original's 0.01)
     # image policy: fully connected steps (conv trunk frozen, features computed once) before the
     # policy_iterations end-to-end steps of every S-step (the original: 5000; 0: none)
     policy_fc_iterations: int = 0
@@ -122,6 +123,7 @@ class MDGPSConfig:
         need(self.policy_iterations >= 0, "policy_iterations", "must be >= 0")
         need(self.policy_fc_iterations >= 0, "policy_fc_iterations", "must be >= 0")
         need(self.policy_batch_size >= 1, "policy_batch_size", "must be >= 1")
+        need(self.conv_init_std > 0, "conv_init_std", "must be > 0")
         need(self.linearization in ("jacobian", "regression"), "linearization",
              "must be 'jacobian' or 'regression'")
         need(self.backend in rollout.BACKENDS, "backend", f"must be one of {rollout.BACKENDS}")
@@ -205,7 +207,7 @@ class MDGPS:
         self.uses_net = c.mode == "mdgps"
         if self.uses_net:
             if task.image_shape is not None:
-                self.module = networks.ConvPolicy(out_dim=task.dU)
+                self.module = networks.ConvPolicy(out_dim=task.dU, trunk_init_std=c.conv_init_std)
                 # the conv trunk runs once per image, the head once per row
                 self.features_fn = networks.make_features_fn(self.module)
                 self.head_fn = networks.make_head_fn(self.module)

@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-from typing import Any, Callable, NamedTuple, Sequence
+from typing import Any, Callable, NamedTuple, Optional, Sequence
 
 import chex
 import flax.linen as nn
@@ -264,9 +264,11 @@ class ConvPolicy(nn.Module):
     num_filters: Sequence[int] = (15, 15, 15)
     init_std: float = 0.01
     input_scale: float = 255.0  # see ConvTrunk
+    trunk_init_std: Optional[float] = None  # the conv layers' initial weight std (None: init_std)
 
     def setup(self):
-        self.trunk = ConvTrunk(num_filters=self.num_filters, init_std=self.init_std, input_scale=self.input_scale)
+        trunk_std = self.init_std if self.trunk_init_std is None else self.trunk_init_std
+        self.trunk = ConvTrunk(num_filters=self.num_filters, init_std=trunk_std, input_scale=self.input_scale)
         self.head = MLP(self.out_dim, hidden=self.hidden, init_std=self.init_std)
 
     def features(self, image: Array) -> Array:
