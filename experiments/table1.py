@@ -30,9 +30,11 @@ METHODS = ("rl", "regression", "s3g", "oracle")
 # Ablations run beside the four methods when asked for (--methods ... s3g_uniform): a method with
 # config overrides, kept in its own run directory and its own (paper-less) table column.
 VARIANTS = {"s3g_uniform": ("s3g", lambda c: dataclasses.replace(
-    c, ioc=dataclasses.replace(c.ioc, importance_weights="uniform")))}
+    c, ioc=dataclasses.replace(c.ioc, importance_weights="uniform"))),
+            # the vision task only: conv features fine-tuned end to end (paper 5.2's second variant)
+            "s3g_finetune": ("s3g", lambda c: dataclasses.replace(c, ioc=dataclasses.replace(c.ioc, train_conv=True)))}
 NAMES = {"rl": "RL policy", "regression": "reward regression", "s3g": "S3G", "oracle": "oracle",
-         "s3g_uniform": "S3G, uniform weights"}
+         "s3g_uniform": "S3G, uniform weights", "s3g_finetune": "S3G, conv fine-tuned"}
 
 
 def _columns(present):

@@ -201,3 +201,42 @@ def test_vision_cost_net_frozen_and_finetuned():
         else:
             assert conv_g == 0.0
         assert float(jnp.abs(g["params"]["phi"]["feat"]["kernel"]).max()) > 0
+
+
+def test_vision_cost_net_one_image_per_trajectory():
+    """A trajectory that carries its t = 0 image once ({"state": [T, dS], "image": [H, W, 3]}):
+    the trunk runs once, and every step's cost and quadratic part equal the per-step network on
+    {"state": state_t, "image": image}; the gradient of the summed cost reaches the trunk when
+    it is fine-tuned (train_conv) and equals the per-step one."""
+    rng = np.random.default_rng(3)
+    T = 4
+    img = jnp.asarray(rng.integers(0, 256, size=(64, 80, 3)), jnp.uint8)
+    states = jnp.asarray(rng.normal(size=(T, 10)), jnp.float32)
+    us = jnp.asarray(rng.normal(size=(T, dU)), jnp.float32)
+    # the trunk of a policy at the original's initialisation (with 0.3 the softmax saturates and
+    # its float32 gradients are rounding noise), the rest of the network large enough to matter
+    pol_mod = networks.ConvPolicy(out_dim=dU)
+    pol_params = jax.jit(networks.init_policy, static_argnums=0)(pol_mod, jax.random.key(4),
+                                                                 {"image": img, "state": states[0]})
+    for train_conv in (False, True):
+        mod = C.VisionCostNet(wu=WU, train_conv=train_conv, init_std=0.3)
+        params = jax.jit(mod.init)(jax.random.key(2), {"image": img, "state": states[0]}, us[0])
+        params = C.init_trunk_from_policy(params, pol_params)
+        fns = C.make_cost_fns(mod)
+        once = {"state": states, "image": img}
+        per_step = {"state": states, "image": jnp.broadcast_to(img, (T,) + img.shape)}
+        steps, quad = jax.jit(fns.trajectory_parts)(params, once, us)
+        assert steps.shape == quad.shape == (T,)
+        np.testing.assert_allclose(steps, jax.jit(fns.step_costs)(params, per_step, us), rtol=1e-5)
+        np.testing.assert_allclose(quad, jax.jit(fns.quadratic_parts)(params, per_step), rtol=1e-5)
+        total = lambda p, o: jnp.sum(fns.trajectory_parts(p, o, us)[0])
+        g_once = jax.jit(jax.grad(total))(params, once)
+        g_step = jax.jit(jax.grad(lambda p: jnp.sum(fns.step_costs(p, per_step, us))))(params)
+        for a, b in zip(jax.tree.leaves(g_once), jax.tree.leaves(g_step)):
+            np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5 * float(jnp.abs(b).max()))
+        conv_g = float(jnp.abs(g_once["params"]["trunk"]["conv1"]["kernel"]).max())
+        assert (conv_g > 0) if train_conv else (conv_g == 0.0)
+        # vmapped over trajectories (as the reward update runs it)
+        batch = jax.tree.map(lambda a: jnp.stack([a, a]), once)
+        b_steps, _ = jax.jit(jax.vmap(fns.trajectory_parts, in_axes=(None, 0, 0)))(params, batch, jnp.stack([us, us]))
+        np.testing.assert_allclose(b_steps[1], steps, rtol=1e-5)

@@ -90,6 +90,12 @@ def test_unknown_method_lists_the_methods():
         methods.build(TASK, "reinforce", EXP)
 
 
+def test_fine_tuned_conv_features_need_an_image_task():
+    cfg = dataclasses.replace(EXP, ioc=dataclasses.replace(EXP.ioc, train_conv=True))
+    with pytest.raises(ValueError, match="ioc.train_conv.*no camera"):
+        methods.build(TASK, "s3g", cfg)  # before any RL run is trained
+
+
 def test_seeds(rl0):
     """Same seed: identical runs; here the seed-0 run of methods.run against test_mdgps's
     MDGPS run built by hand with the same settings (seed 0, labeled MDPs, true cost). Another

@@ -66,3 +66,31 @@ def test_vision_s3g_seeds_batched_equal_separate_runs(tmp_path):
         np.testing.assert_allclose(act(r.state), want, rtol=0, atol=0.05 * np.abs(want).max())
     gains = lambda r: np.asarray(r.state.policy.traj.K)
     assert np.abs(gains(got[1]) - gains(alone[0])).max() > 0.05 * np.abs(gains(alone[0])).max()
+
+
+def test_vision_s3g_fine_tunes_the_conv_features_end_to_end(tmp_path):
+    """``ioc.train_conv``: the reward fine-tunes its own copy of the RL trunk by Eq. 3 and the
+    policy's S-step trains its conv layers (paper 5.2's second variant): after one iteration
+    both trunks have moved away from the RL trunk they started from, and the reward's archive
+    keeps one image per trajectory."""
+    cfg = tiny_vision()
+    cfg = dataclasses.replace(cfg, ioc=dataclasses.replace(cfg.ioc, train_conv=True))
+    rl = train.train("reacher_vision", "rl", cfg, 0, str(tmp_path / "rl"), progress=False, evaluate=False)
+    got = train.train("reacher_vision", "s3g", cfg, 0, str(tmp_path / "s3g"), progress=False, evaluate=False,
+                      rl_result=rl)
+    rl_trunk = rl.trainer.policy_state(rl.state).policy.net["params"]["trunk"]
+    pol_trunk = got.state.policy.policy.net["params"]["trunk"]
+    cost_trunk = got.state.cost_params["params"]["trunk"]
+    for name in ("conv1", "conv3"):
+        a = np.asarray(rl_trunk[name]["kernel"])
+        assert not np.array_equal(np.asarray(cost_trunk[name]["kernel"]), a), name
+        assert not np.array_equal(np.asarray(pol_trunk[name]["kernel"]), a), name
+        assert np.all(np.isfinite(np.asarray(cost_trunk[name]["kernel"])))
+    samples = got.state.samples
+    assert set(samples.obs) == {"state", "image"}
+    assert samples.obs["image"].shape == (samples.valid.shape[0],) + tuple(got.task.image_shape) + (3,)
+    assert samples.obs["state"].shape[:2] == (samples.valid.shape[0], got.task.T)
+    # the checkpointed run loads again (its archive holds the images)
+    again = train.load_run(str(tmp_path / "s3g"), rl_result=rl)
+    np.testing.assert_array_equal(np.asarray(again.state.cost_params["params"]["trunk"]["conv1"]["kernel"]),
+                                  np.asarray(cost_trunk["conv1"]["kernel"]))

@@ -155,10 +155,16 @@ def build(task_name: str, method: str, config=None, seed: int = 0, rl_result: Op
             init_fn = lambda key: post(algo.init(key))
         return Trainer(method, task, config, seed, algo, cfg.iterations, init_fn, rl_result)
 
+    finetune = method == "s3g" and config.ioc.train_conv
+    if finetune and (task.image_shape is None or cfg.mode != "mdgps"):
+        raise ValueError(f"ioc.train_conv: fine-tuning conv features needs an image task with a network policy "
+                         f"(task {task_name!r} has {'no camera' if task.image_shape is None else 'mode ' + cfg.mode}); "
+                         f"leave it False")
     rl_result = rl_result or run(task_name, "rl", config, seed, progress=progress)
     algo_rl = rl_result.trainer.algo
     rl_state = rl_result.trainer.policy_state(rl_result.state)
-    context_fn = vision_context(task, algo_rl)
+    # the reward's context: the frozen features of the RL trunk, or (fine-tuned) each MDP's image
+    context_fn = s3g_lib.image_context if finetune else vision_context(task, algo_rl)
     key = jax.random.PRNGKey(seed + 1000)
     k_demo, k_reg = jax.random.split(key)
     demos, demo_traj = s3g_lib.make_demos(task, algo_rl, rl_state, k_demo, config.num_demos, context_fn)
@@ -169,16 +175,23 @@ def build(task_name: str, method: str, config=None, seed: int = 0, rl_result: Op
     policy_init = _init_from_rl(task, cfg, rl_result) if config.init_from_rl else None
     if task.image_shape is not None and cfg.mode == "mdgps":
         # Vision: the policy starts from the RL network with its conv features frozen (paper 5.2's
-        # "features frozen" variant, what the original ran).
-        cfg = dataclasses.replace(cfg, freeze_conv=True, refit_obs_norm=False)
+        # "features frozen" variant, what the original ran), or fine-tuned by the S-steps.
+        cfg = dataclasses.replace(cfg, freeze_conv=not finetune, refit_obs_norm=False)
         policy_init = _init_from_rl(task, cfg, rl_result)
 
-    cost_params_init, ioc_cfg = None, config.ioc
+    cost_params_init, ioc_cfg, module = None, config.ioc, _cost_module(task, config)
     if method == "regression":
         cost_params_init = fit_regression_cost(task, config, algo_rl, rl_state, demo_traj, context_fn, k_reg)
         ioc_cfg = None
+    if finetune:  # the reward's conv trunk starts as a copy of the RL policy's
+        module = cost_net.VisionCostNet(wu=(config.ioc.wu,) * task.dU, hidden=tuple(config.ioc.hidden),
+                                        feature_dim=config.ioc.feature_dim, train_conv=True)
+        example = s3g_lib.step_obs_example(jax.tree.map(lambda a: a[0], demos.obs))
+        cost_params_init = cost_net.init_trunk_from_policy(
+            cost_net.init_cost(module, jax.random.PRNGKey(config.ioc.seed), example, jnp.zeros(task.dU)),
+            rl_state.policy)
     algo = s3g_lib.S3G(task, cfg, ioc_cfg, demos, context_fn=context_fn, policy_init=policy_init,
-                       cost_module=_cost_module(task, config), cost_params_init=cost_params_init)
+                       cost_module=module, cost_params_init=cost_params_init)
     return Trainer(method, task, config, seed, algo, cfg.iterations, algo.init, rl_result)
 
 

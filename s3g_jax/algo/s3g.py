@@ -63,6 +63,11 @@ class IOCConfig:
     # iteration on. Long horizons (T = 200) make the mixture weights degenerate (one sample
     # carries nearly all the weight), see docs/fidelity.md.
     importance_weights: str = "mixture"
+    # Vision: the S3G reward fine-tunes its own copy of the RL policy's conv trunk end to end by
+    # Eq. 3, and the policy's S-steps train its conv layers too (paper 5.2's second variant);
+    # False: the features stay frozen in both (what the original ran). Reward regression keeps
+    # frozen features either way.
+    train_conv: bool = False
 
     def validate(self) -> "IOCConfig":
         for f in ("iterations", "demo_batch_size", "sample_batch_size"):
@@ -81,12 +86,13 @@ class IOCConfig:
 class Demos(NamedTuple):
     """D_piRL: the RL policy's samples in the labeled MDPs, filtered by success.
 
-    obs: the learned reward's observations [Nd, T, dO]; x [Nd, T, dX]; u [Nd, T, dU];
+    obs: the learned reward's observations [Nd, T, dO] (a fine-tuned vision reward:
+    {"state": [Nd, T, dS], "image": [Nd, H, W, 3]}); x [Nd, T, dX]; u [Nd, T, dU];
     valid [Nd] (succeeded); proposals: the LG controllers (or linearisations of the RL
     network) that produced them, one per labeled MDP [Ml, ...]; counts [Ml] (valid demos of each).
     """
 
-    obs: Array
+    obs: Any
     x: Array
     u: Array
     valid: Array
@@ -105,12 +111,20 @@ class S3GState(NamedTuple):
     num_proposals: Array  # int32
 
 
-def reward_obs(task: Task, x: Array, context: Array) -> Array:
+def _is_image(context) -> bool:
+    return jnp.ndim(context) == 3  # [H, W, 3]: the MDP's t = 0 frame (a fine-tuned vision reward)
+
+
+def reward_obs(task: Task, x: Array, context: Array):
     """The learned reward's observation of ONE state: x itself, or for the vision task the
-    robot state and the frozen image features (``context``) of that MDP."""
+    robot state and the frozen image features (``context`` [F]) of that MDP, or, for a reward
+    that fine-tunes its own conv trunk, the robot state and the MDP's image (``context``
+    [H, W, 3]) as {"state": [dS], "image": [H, W, 3]}."""
     if task.image_shape is None:
         return x
     obs = task.observe_x(x, task._dummy_image())
+    if _is_image(context):
+        return {"state": obs["state"], "image": context}
     return jnp.concatenate([obs["state"], context], axis=-1)
 
 
@@ -124,9 +138,36 @@ def learned_cost(task: Task, fns: cost_net.CostFns):
     return cost
 
 
-def trajectory_reward_obs(task: Task, x: Array, context: Array) -> Array:
-    """x [M, N, T, dX], context [M, dC] -> reward observations [M, N, T, dO]."""
+def trajectory_reward_obs(task: Task, x: Array, context: Array):
+    """x [M, N, T, dX], context [M, dC] -> reward observations [M, N, T, dO]; with image contexts
+    [M, H, W, 3]: {"state": [M, N, T, dS], "image": [M, N, H, W, 3]} (one image per trajectory,
+    not per step: ``cost_net.CostFns.trajectory_parts`` runs the trunk once per trajectory)."""
+    if task.image_shape is not None and context.ndim == 4:
+        state = jax.vmap(jax.vmap(jax.vmap(lambda xt: task.observe_x(xt, task._dummy_image())["state"])))(x)
+        image = jnp.broadcast_to(context[:, None], (x.shape[0], x.shape[1]) + context.shape[1:])
+        return {"state": state, "image": image}
     return jax.vmap(lambda xm, cm: jax.vmap(jax.vmap(lambda xt: reward_obs(task, xt, cm)))(xm))(x, context)
+
+
+def image_context(traj: Trajectories, policy=None) -> Array:
+    """Per-condition context of a vision reward that fine-tunes its own trunk: each MDP's t = 0
+    image [M, H, W, 3] (the ``context_fn`` signature; ``policy`` is not used)."""
+    del policy
+    return traj.obs["image"][:, 0]
+
+
+def _flat(tree):
+    """Leading [M, N] axes of every leaf merged into one."""
+    return jax.tree.map(lambda a: a.reshape((-1,) + a.shape[2:]), tree)
+
+
+def step_obs_example(traj_obs):
+    """A zero observation of ONE step from one trajectory's observations (obs [T, dO], or
+    {"state": [T, dS], "image": [H, W, 3]})."""
+    if isinstance(traj_obs, dict):
+        return {"state": jnp.zeros(traj_obs["state"].shape[1:], jnp.float32),
+                "image": jnp.zeros_like(traj_obs["image"])}
+    return jnp.zeros(traj_obs.shape[1:], jnp.float32)
 
 
 def sampling_proposals(algo: mdgps.MDGPS, state: mdgps.MDGPSState, traj: Trajectories) -> LinearGaussianPolicy:
@@ -159,8 +200,7 @@ def make_demos(task: Task, algo_rl: mdgps.MDGPS, state_rl: mdgps.MDGPSState, key
     context = jnp.zeros((algo_rl.M, 0)) if context_fn is None else context_fn(traj, state_rl.policy)
     ok = jax.vmap(jax.vmap(task.success))(traj.x)  # [Ml, Nd]
     obs = trajectory_reward_obs(task, traj.x, context)
-    flat = lambda a: a.reshape((-1,) + a.shape[2:])
-    demos = Demos(obs=flat(obs), x=flat(traj.x), u=flat(traj.u), valid=flat(ok), proposals=proposals,
+    demos = Demos(obs=_flat(obs), x=_flat(traj.x), u=_flat(traj.u), valid=_flat(ok), proposals=proposals,
                   counts=jnp.sum(ok, axis=1).astype(jnp.float32))
     return demos, traj
 
@@ -189,7 +229,7 @@ class S3G:
         self.ioc_config = None if ioc_config is None else ioc_config.validate()
         self.demos = demos
         params = task.unlabeled() if params is None else params
-        dO = demos.obs.shape[-1]
+        self.traj_obs_example = jax.tree.map(lambda a: jnp.zeros_like(a[0]), demos.obs)  # ONE trajectory
         wu = (self.ioc_config.wu if self.ioc_config is not None else 1e-3,) * task.dU
         self.module = cost_module or cost_net.CostNet(wu=wu, hidden=tuple(
             (self.ioc_config or IOCConfig()).hidden), feature_dim=(self.ioc_config or IOCConfig()).feature_dim)
@@ -202,7 +242,6 @@ class S3G:
         M, N = self.algo.M, config.num_samples
         self.sample_capacity = config.iterations * M * N
         self.proposal_capacity = demos.proposals.K.shape[0] + config.iterations * M
-        self.dO = dO
         self.iteration = jax.jit(self._iteration)
 
     def init(self, key: Array) -> S3GState:
@@ -215,10 +254,10 @@ class S3G:
             cost_params = self.cost_params_init
         else:
             seed = (self.ioc_config or IOCConfig()).seed
-            cost_params = cost_net.init_cost(self.module, jax.random.PRNGKey(seed), jnp.zeros(self.dO),
-                                             jnp.zeros(task.dU))
+            cost_params = cost_net.init_cost(self.module, jax.random.PRNGKey(seed),
+                                             step_obs_example(self.traj_obs_example), jnp.zeros(task.dU))
         T = task.T
-        samples = ioc.empty_archive(self.sample_capacity, jnp.zeros((T, self.dO)), jnp.zeros((T, task.dU)),
+        samples = ioc.empty_archive(self.sample_capacity, self.traj_obs_example, jnp.zeros((T, task.dU)),
                                     jnp.zeros((T, task.dX)))
         d = self.demos
         demos = ioc.SampleArchive(d.obs, d.u, d.x, jnp.zeros(d.valid.shape), d.valid,
@@ -267,8 +306,7 @@ class S3G:
         counts = state.proposal_counts.at[idx].set(float(N))
         context = algo.context(traj, state.policy.policy)
         obs = trajectory_reward_obs(self.task, traj.x, context)
-        flat = lambda a: a.reshape((-1,) + a.shape[2:])
-        samples = ioc.append(state.samples, flat(obs), flat(traj.u), flat(traj.x))
+        samples = ioc.append(state.samples, _flat(obs), _flat(traj.u), _flat(traj.x))
         state = state._replace(samples=samples, proposals=proposals, proposal_counts=counts,
                                num_proposals=state.num_proposals + M)
         prev_cost_params = state.cost_params

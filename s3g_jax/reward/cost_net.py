@@ -61,7 +61,7 @@ class _Quadratic(nn.Module):
         A phi + b = h (W A^T) + (A c + b). Under vmap over h the [dH, dim] product W A^T is
         formed once, so each row costs one matrix-vector product less than q(phi)."""
         z = h @ (W @ self.A.T) + (self.A @ c + self.b)
-        return jnp.sum(jnp.square(z))
+        return jnp.sum(jnp.square(z), axis=-1)  # h [T, dH] (rows): [T]
 
 
 # Hidden widths are padded with zero weights to a multiple of this inside the computation
@@ -225,6 +225,19 @@ class VisionCostNet(nn.Module):
     def __call__(self, o: dict, u: Array) -> Array:
         return self.quadratic(o) + _action_cost(self.wu, u)
 
+    def trajectory_parts(self, o: dict, u: Array) -> tuple[Array, Array]:
+        """(per-step costs [T], quadratic parts [T]) of ONE trajectory whose image is the same at
+        every step: o {"state": [T, dS], "image": [H, W, 3]} (the t = 0 frame), u [T, dU]. The
+        trunk runs once; every step equals ``parts`` of {"state": state_t, "image": image}."""
+        img_feats = self.trunk(o["image"])
+        if not self.train_conv:
+            img_feats = jax.lax.stop_gradient(img_feats)
+        state = jnp.asarray(o["state"], jnp.float32)
+        rows = jnp.concatenate([state, jnp.broadcast_to(img_feats, (state.shape[0],) + img_feats.shape)], axis=-1)
+        q = _quadratic_of_features(self, rows)
+        a = jax.vmap(lambda ut: _action_cost(self.wu, ut))(u)
+        return q + a, q
+
 
 def init_trunk_from_policy(cost_params: PyTree, policy_params: PyTree) -> PyTree:
     """Copy a trained ConvPolicy's conv trunk into VisionCostNet variables.
@@ -279,7 +292,12 @@ class CostFns:
     def trajectory_parts(self, params: PyTree, o: PyTree, u: Array) -> tuple[Array, Array]:
         """(step_costs, quadratic_parts) of one trajectory, o [T, ...], u [T, dU] -> ([T], [T]),
         from ONE network pass per step where the module has a ``parts`` method (``CostNet``,
-        ``VisionCostNet``: c = quadratic part + action term); two passes otherwise."""
+        ``VisionCostNet``: c = quadratic part + action term); two passes otherwise. A
+        ``VisionCostNet`` trajectory may carry one image for all its steps (o {"state": [T, dS],
+        "image": [H, W, 3]}): its trunk then runs once (``VisionCostNet.trajectory_parts``)."""
+        if hasattr(type(self.module), "trajectory_parts") and isinstance(o, dict) and jnp.ndim(o["image"]) == 3:
+            # one image for the whole trajectory (VisionCostNet): the trunk runs once
+            return self.module.apply(params, o, u, method=type(self.module).trajectory_parts)
         if not hasattr(type(self.module), "parts"):
             return self.step_costs(params, o, u), self.quadratic_parts(params, o)
         step = lambda oo, uu: self.module.apply(params, oo, uu, method=type(self.module).parts)
