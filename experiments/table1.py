@@ -517,9 +517,14 @@ TRIALS_FILE = "eval_trials.json"
 
 def _trial_eval(run_dir, num_trials, rollouts_per_trial):
     """The original's evaluation protocol (``evaluate.trial_success``) of a finished run's policy in
-    its task's test sweep, cached in RUN/eval_trials.json (recomputed when the protocol differs)."""
+    its task's test sweep, cached in RUN/eval_trials.json (recomputed when the protocol differs, or
+    when the run's eval.json does: the run was trained again)."""
+    import hashlib
+
     path = os.path.join(run_dir, TRIALS_FILE)
-    want = {"num_trials": num_trials, "rollouts_per_trial": list(rollouts_per_trial)}
+    with open(os.path.join(run_dir, "eval.json"), "rb") as f:  # a run trained again has a new one
+        run_digest = hashlib.sha256(f.read()).hexdigest()
+    want = {"num_trials": num_trials, "rollouts_per_trial": list(rollouts_per_trial), "eval_json_sha256": run_digest}
     if os.path.exists(path):
         with open(path) as f:
             doc = json.load(f)

@@ -62,6 +62,12 @@ def test_parallel_jobs_match_the_sequential_run_and_name_failed_jobs(tmp_path, m
         raise AssertionError("load_run called although eval_trials.json matches")
     monkeypatch.setattr(table1.train, "load_run", no_load)
     table1.reevaluate(os.path.join(seq, "runs"), os.path.join(seq, "trials"), num_trials=2, rollouts_per_trial=(1, 2))
+    # ... unless the run was trained again (its eval.json changed)
+    with open(os.path.join(seq, "runs", "reacher_mass", "seed0", "s3g", "eval.json"), "a") as f:
+        f.write("\n")
+    with pytest.raises(AssertionError, match="load_run called"):
+        table1.reevaluate(os.path.join(seq, "runs"), os.path.join(seq, "trials"), num_trials=2,
+                          rollouts_per_trial=(1, 2))
 
 
 def test_bad_jobs_value():
