@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import hashlib
 import json
 import os
 import time
@@ -500,6 +501,11 @@ def _finished_runs(runs_dir, tasks=None):
     return found
 
 
+def _seeds_found(found):
+    """The seeds that ``_finished_runs`` found, sorted."""
+    return sorted({seed for by_m in found.values() for runs in by_m.values() for seed, _ in runs})
+
+
 def collect(runs_dir, out_dir, tasks=None):
     """The table and Figure 3 from finished run directories (``RUNS/TASK/seedN/METHOD/eval.json``),
     without training: every method with the seeds it has (a cell says when it has fewer seeds
@@ -508,7 +514,7 @@ def collect(runs_dir, out_dir, tasks=None):
     all_results = {t: (experiments.get(t), {m: [_read_eval(base, m, seed) for seed, base in runs]
                                             for m, runs in by_m.items()}, {})
                    for t, by_m in found.items()}
-    seeds = sorted({seed for by_m in found.values() for runs in by_m.values() for seed, _ in runs})
+    seeds = _seeds_found(found)
     write_outputs(all_results, out_dir, seeds, None)
 
 
@@ -519,8 +525,6 @@ def _trial_eval(run_dir, num_trials, rollouts_per_trial):
     """The original's evaluation protocol (``evaluate.trial_success``) of a finished run's policy in
     its task's test sweep, cached in RUN/eval_trials.json (recomputed when the protocol differs, or
     when the run's eval.json does: the run was trained again)."""
-    import hashlib
-
     path = os.path.join(run_dir, TRIALS_FILE)
     with open(os.path.join(run_dir, "eval.json"), "rb") as f:  # a run trained again has a new one
         run_digest = hashlib.sha256(f.read()).hexdigest()
@@ -555,7 +559,7 @@ def reevaluate(runs_dir, out_dir, tasks=None, num_trials=20, rollouts_per_trial=
     docs = {t: {m: [(seed, _trial_eval(base_m, num_trials, rollouts_per_trial))
                     for seed, base_m in ((s, os.path.join(b, m)) for s, b in runs)]
                 for m, runs in by_m.items()} for t, by_m in found.items()}
-    seeds = sorted({seed for by_m in found.values() for runs in by_m.values() for seed, _ in runs})
+    seeds = _seeds_found(found)
     for n in rollouts_per_trial:
         all_results = {t: (experiments.get(t), {m: [{"test": d["test"][str(n)], "test_values": d["test_values"],
                                                      "seed": seed} for seed, d in runs]
@@ -629,15 +633,12 @@ if __name__ == "__main__":
     if a.collect:
         collect(a.collect, a.out, a.tasks)
         raise SystemExit(0)
-    if a.reevaluate:
-        from s3g_jax import cache
-
-        cache.enable()
-        reevaluate(a.reevaluate, a.out, a.tasks, a.trials, tuple(a.rollouts_per_trial))
-        raise SystemExit(0)
     from s3g_jax import cache
 
     cache.enable()
+    if a.reevaluate:
+        reevaluate(a.reevaluate, a.out, a.tasks, a.trials, tuple(a.rollouts_per_trial))
+        raise SystemExit(0)
     # Through the imported module, so that worker processes find its functions by their module name.
     from experiments import table1 as _module
 

@@ -179,13 +179,11 @@ def build(task_name: str, method: str, config=None, seed: int = 0, rl_result: Op
         cfg = dataclasses.replace(cfg, freeze_conv=not finetune, refit_obs_norm=False)
         policy_init = _init_from_rl(task, cfg, rl_result)
 
-    cost_params_init, ioc_cfg, module = None, config.ioc, _cost_module(task, config)
+    cost_params_init, ioc_cfg, module = None, config.ioc, _cost_module(task, config, finetune)
     if method == "regression":
         cost_params_init = fit_regression_cost(task, config, algo_rl, rl_state, demo_traj, context_fn, k_reg)
         ioc_cfg = None
     if finetune:  # the reward's conv trunk starts as a copy of the RL policy's
-        module = cost_net.VisionCostNet(wu=(config.ioc.wu,) * task.dU, hidden=tuple(config.ioc.hidden),
-                                        feature_dim=config.ioc.feature_dim, train_conv=True)
         example = s3g_lib.step_obs_example(jax.tree.map(lambda a: a[0], demos.obs))
         cost_params_init = cost_net.init_trunk_from_policy(
             cost_net.init_cost(module, jax.random.PRNGKey(config.ioc.seed), example, jnp.zeros(task.dU)),
@@ -195,9 +193,11 @@ def build(task_name: str, method: str, config=None, seed: int = 0, rl_result: Op
     return Trainer(method, task, config, seed, algo, cfg.iterations, algo.init, rl_result)
 
 
-def _cost_module(task, config):
-    return cost_net.CostNet(wu=(config.ioc.wu,) * task.dU, hidden=tuple(config.ioc.hidden),
-                            feature_dim=config.ioc.feature_dim)
+def _cost_module(task, config, fine_tune_conv=False):
+    """The learned cost of the IOC config: a ``CostNet`` on [state, frozen features], or with
+    ``fine_tune_conv`` a ``VisionCostNet`` that trains its own conv trunk."""
+    kw = dict(wu=(config.ioc.wu,) * task.dU, hidden=tuple(config.ioc.hidden), feature_dim=config.ioc.feature_dim)
+    return cost_net.VisionCostNet(**kw, train_conv=True) if fine_tune_conv else cost_net.CostNet(**kw)
 
 
 def fit_regression_cost(task, config, algo_rl, rl_state, demo_traj, context_fn, key):

@@ -142,7 +142,7 @@ def trajectory_reward_obs(task: Task, x: Array, context: Array):
     """x [M, N, T, dX], context [M, dC] -> reward observations [M, N, T, dO]; with image contexts
     [M, H, W, 3]: {"state": [M, N, T, dS], "image": [M, N, H, W, 3]} (one image per trajectory,
     not per step: ``cost_net.CostFns.trajectory_parts`` runs the trunk once per trajectory)."""
-    if task.image_shape is not None and context.ndim == 4:
+    if task.image_shape is not None and _is_image(context[0]):
         state = jax.vmap(jax.vmap(jax.vmap(lambda xt: task.observe_x(xt, task._dummy_image())["state"])))(x)
         image = jnp.broadcast_to(context[:, None], (x.shape[0], x.shape[1]) + context.shape[1:])
         return {"state": state, "image": image}
