@@ -32,10 +32,14 @@ METHODS = ("rl", "regression", "s3g", "oracle")
 # config overrides, kept in its own run directory and its own (paper-less) table column.
 VARIANTS = {"s3g_uniform": ("s3g", lambda c: dataclasses.replace(
     c, ioc=dataclasses.replace(c.ioc, importance_weights="uniform"))),
+            # the original code's effective weights (reference 4.11.3): samples uniform, demos out of log Z
+            "s3g_original": ("s3g", lambda c: dataclasses.replace(
+                c, ioc=dataclasses.replace(c.ioc, importance_weights="original"))),
             # the vision task only: conv features fine-tuned end to end (paper 5.2's second variant)
             "s3g_finetune": ("s3g", lambda c: dataclasses.replace(c, ioc=dataclasses.replace(c.ioc, train_conv=True)))}
 NAMES = {"rl": "RL policy", "regression": "reward regression", "s3g": "S3G", "oracle": "oracle",
-         "s3g_uniform": "S3G, uniform weights", "s3g_finetune": "S3G, conv fine-tuned"}
+         "s3g_uniform": "S3G, uniform weights",
+         "s3g_original": "S3G, the original's weights", "s3g_finetune": "S3G, conv fine-tuned"}
 
 
 def _columns(present):
@@ -190,7 +194,7 @@ def _job(task_name, seeds, m, runs_dir, quick, backend, progress, cache_dir):
 
 # Methods that build on an RL run, longest first where no durations are known (S3G's reward
 # update is the most work).
-_ORDER = ("s3g", "s3g_uniform", "oracle", "regression")
+_ORDER = ("s3g", "s3g_uniform", "s3g_original", "oracle", "regression")
 
 
 def work_proxy(task_name, m, num_seeds, quick=False, backend=None):

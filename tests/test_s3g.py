@@ -265,23 +265,27 @@ def test_reward_update_lowers_the_ioc_loss(run, steps):
             np.testing.assert_array_equal(np.asarray(arc.log_q)[~valid], 0.0)
 
 
-def test_uniform_importance_weights(run, steps, demos, poisoned):
+@pytest.mark.parametrize("weights", ["uniform", "original"])
+def test_constant_importance_weights(run, steps, demos, poisoned, weights):
     """importance_weights="uniform": log q stays 0 for every trajectory (the partition function
-    is an unweighted mean over demos and samples), and the update still lowers that loss."""
-    algo = s3g.S3G(poisoned, S3G_CFG, dataclasses.replace(IOC_CFG, importance_weights="uniform"), demos)
+    is an unweighted mean over demos and samples); "original": 0 for the policy samples and the
+    demos out of the partition function (an unweighted mean over the samples alone). In both
+    the update lowers that loss."""
+    algo = s3g.S3G(poisoned, S3G_CFG, dataclasses.replace(IOC_CFG, importance_weights=weights), demos)
     appended = steps[0]["appended"]
     rewarded, _ = jax.jit(algo.reward_update)(appended, jax.random.PRNGKey(5))
     np.testing.assert_array_equal(np.asarray(rewarded.samples.log_q), 0.0)
-    np.testing.assert_array_equal(np.asarray(rewarded.demos.log_q), 0.0)
+    np.testing.assert_array_equal(np.asarray(rewarded.demos.log_q), np.float32(0.0 if weights == "uniform" else s3g.EXCLUDED_LOG_Q))
 
-    def uniform_loss(params):
+    def constant_weight_loss(params):
         dv, sv = np.asarray(appended.demos.valid), np.asarray(appended.samples.valid)
         cd, cs, _, _, quad = (np.asarray(a, np.float64) for a in _archive_terms(algo.fns, params, rewarded))
-        z = -np.concatenate([cd[dv], cs[sv]])
+        z = -np.concatenate([cd[dv], cs[sv]]) if weights == "uniform" else -cs[sv]
         slope = quad[dv][:, 2:] - quad[dv][:, 1:-1]
         mono = np.mean(np.sum(0.5 * np.maximum(slope + 1.0, 0.0) ** 2, axis=1)) * IOC_CFG.demo_batch_size
         return np.mean(cd[dv]) + np.log(np.mean(np.exp(z - z.max()))) + z.max() + IOC_CFG.mono_weight * mono
 
-    assert uniform_loss(rewarded.cost_params) < uniform_loss(appended.cost_params)
+    assert constant_weight_loss(rewarded.cost_params) < constant_weight_loss(appended.cost_params)
+    assert np.all([np.all(np.isfinite(a)) for a in jax.tree.leaves(rewarded.cost_params)])
     with pytest.raises(ValueError, match="importance_weights"):
         dataclasses.replace(IOC_CFG, importance_weights="bogus").validate()

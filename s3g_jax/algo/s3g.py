@@ -40,7 +40,11 @@ from s3g_jax.types import LinearGaussianPolicy, NetworkPolicy, Trajectories
 Array = jax.Array
 
 
-IMPORTANCE_WEIGHTS = ("mixture", "uniform")
+IMPORTANCE_WEIGHTS = ("mixture", "uniform", "original")
+
+# log q given to the demonstrations under importance_weights="original": far above any cost, so
+# that exp(-C - log q) is 0 and they leave the partition function (finite: no inf arithmetic).
+EXCLUDED_LOG_Q = 1e30
 
 
 @dataclasses.dataclass(frozen=True)
@@ -58,10 +62,13 @@ class IOCConfig:
     seed: int = 1
     # How the partition function's importance weights are formed (docs/fidelity.md, reward):
     # "mixture": 1 / q(tau) under the count-weighted mixture of every proposal (the paper, Eq. 3);
-    # "uniform": q constant (an unweighted mean of exp(-C) over D_samp, demos included), which
-    # is what the original code's indexing effectively did for policy samples from its third
-    # iteration on. Long horizons (T = 200) make the mixture weights degenerate (one sample
-    # carries nearly all the weight), see docs/fidelity.md.
+    # "uniform": q constant (an unweighted mean of exp(-C) over D_samp, demos included);
+    # "original": what the original code's weights effectively were from its third iteration on
+    # (reference 4.11.3): every policy sample the same weight, and the demonstrations, whose
+    # log q under the near-deterministic demo controller is hundreds of nats above the samples',
+    # out of the partition function (log Z over the policy samples alone). Long horizons make
+    # the mixture weights degenerate (one trajectory carries nearly all the weight), see
+    # docs/fidelity.md.
     importance_weights: str = "mixture"
     # Vision: the S3G reward fine-tunes its own copy of the RL policy's conv trunk end to end by
     # Eq. 3, and the policy's S-steps train its conv layers too (paper 5.2's second variant);
@@ -284,8 +291,11 @@ class S3G:
             samples = ioc.update_log_q(state.samples, state.proposals, state.proposal_counts, new, M * N)
             demos = ioc.update_log_q(state.demos, state.proposals, state.proposal_counts, new,
                                      state.demos.valid.shape[0])
-        else:  # "uniform": log q = 0 for every trajectory
+        elif c.importance_weights == "uniform":  # log q = 0 for every trajectory
             samples, demos = state.samples, state.demos
+        else:  # "original": log q = 0 for the policy samples, the demos out of log Z
+            samples = state.samples
+            demos = state.demos._replace(log_q=jnp.full_like(state.demos.log_q, EXCLUDED_LOG_Q))
         params, opt_state, m = ioc.ioc_update(
             state.cost_params, state.cost_opt_state, self.optimizer, self.fns, demos, samples, key,
             c.iterations, c.demo_batch_size, c.sample_batch_size, c.mono_weight)
