@@ -66,7 +66,8 @@ def make_task(name: str):
     model stepped with MJX's iterative constraint solver instead of the exact joint-limit solve
     (``exact_limits=False``; the reachers); ``NAME@convex`` the tuned model colliding capsules with
     boxes through MJX's general convex routine instead of its planar closed form
-    (``planar_walls=False``; the cheetah)."""
+    (``planar_walls=False``; the cheetah); ``NAME@dense`` the tuned model with the dense constraint
+    Jacobian instead of the sparse one (for an accelerator: the sparse one is the CPU's choice)."""
     import dataclasses
 
     from s3g_jax import envs
@@ -78,8 +79,13 @@ def make_task(name: str):
         return dataclasses.replace(envs.make(base), name=name, exact_limits=False)
     if variant == "convex":
         return dataclasses.replace(envs.make(base), name=name, planar_walls=False)
+    if variant == "dense":
+        task = envs.make(base)
+        if 'jacobian="sparse"' not in task.xml:
+            raise ValueError(f"task {name!r}: {base}'s model does not set jacobian=\"sparse\"")
+        return dataclasses.replace(task, name=name, xml=task.xml.replace('jacobian="sparse"', 'jacobian="dense"'))
     if variant != "untuned":
-        raise ValueError(f"task {name!r}: the variants are NAME@untuned, NAME@iterative and NAME@convex")
+        raise ValueError(f"task {name!r}: the variants are NAME@untuned, NAME@iterative, NAME@convex and NAME@dense")
     return dataclasses.replace(envs.factory(base)(tuned=False), name=name)
 
 
