@@ -131,10 +131,9 @@ def guarded(run: Run, name: str, budget: common.Budget, cap_s: float, need_s: fl
 # ---------------------------------------------------------------------- sections
 def env_section(run: Run, p, budget, cap_s):
     from benchmarks import env_throughput as et
-    from s3g_jax import envs
 
     for name in p.get("env_tasks", TASKS_ENV):
-        task = envs.make(name)
+        task = et.make_task(name)  # a registered task or a variant (NAME@dense, NAME@convex, ...)
         key = jax.random.PRNGKey(0)
         gain = et.controller(task, key)
         reset = jax.jit(jax.vmap(task.reset, in_axes=(0, None)))
@@ -372,7 +371,8 @@ def main(argv=None):
     ap.add_argument("--smoke", action="store_true", help="tiny sizes, to check the script")
     ap.add_argument("--backend", default="mjx", choices=["mjx", "native"], help="physics of the iterations")
     ap.add_argument("--sections", nargs="+", default=list(SHARES), choices=list(SHARES))
-    ap.add_argument("--env-tasks", nargs="+", help=f"tasks of the env section (default {' '.join(TASKS_ENV)})")
+    ap.add_argument("--env-tasks", nargs="+",
+                    help=f"tasks (or variants, NAME@dense ...) of the env section (default {' '.join(TASKS_ENV)})")
     ap.add_argument("--env-sizes", nargs="+", type=int, help="numbers of MDPs of the env section")
     ap.add_argument("--shares", nargs="+", type=float,
                     help="budget shares of env, iteration, functions, stages (default "
