@@ -151,7 +151,7 @@ class Progress:
 
 def _summary_row(i: int, metrics: dict, samples: int, seconds: float, compile_seconds: float) -> dict:
     row = {"iteration": i, "samples": samples, "seconds": seconds, "compile_seconds": compile_seconds}
-    for k in ("cost", "true_cost", "s_step_loss", "ioc_loss", "ioc_nll"):
+    for k in ("cost", "true_cost", "s_step_loss", "ioc_loss", "ioc_nll", "ioc_ess", "ioc_demo_share"):
         if k in metrics:
             row[k] = float(np.asarray(metrics[k]))
     row["success_train"] = float(np.mean(metrics["success"]))

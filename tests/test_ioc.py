@@ -5,6 +5,7 @@ import functools
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 from scipy.stats import multivariate_normal
 
 from s3g_jax.reward import cost_net as C
@@ -75,6 +76,31 @@ def test_log_partition_stable_for_huge_costs():
     np.testing.assert_allclose(jax.jit(ioc.log_partition)(costs, log_q), v)
     vm = jax.vmap(ioc.log_partition)(jnp.stack([costs, costs + 1]), jnp.stack([log_q, log_q]))
     np.testing.assert_allclose(vm, [v, v - 1.0], rtol=1e-6)
+
+
+def test_partition_diagnostics_match_numpy():
+    rng = np.random.default_rng(7)
+    for scale in (1.0, 30.0, 1e3):  # from even weights to one trajectory carrying them all
+        costs = jnp.asarray(rng.normal(size=12) * scale, jnp.float32)
+        log_q = jnp.asarray(rng.normal(size=12) * scale, jnp.float32)
+        ess, share = ioc.partition_diagnostics(costs, log_q, 4)
+        a = -np.asarray(costs, np.float64) - np.asarray(log_q, np.float64)
+        w = np.exp(a - a.max())
+        np.testing.assert_allclose(ess, w.sum() ** 2 / np.sum(w ** 2), rtol=1e-4)
+        np.testing.assert_allclose(share, w[:4].sum() / w.sum(), rtol=1e-4, atol=1e-7)
+        assert 1.0 - 1e-5 <= float(ess) <= 12.0 + 1e-4
+    # equal weights: ess = Ns, the demos' share their fraction; no demos: share 0
+    ess, share = ioc.partition_diagnostics(jnp.ones(8), jnp.zeros(8), 2)
+    np.testing.assert_allclose([ess, share], [8.0, 0.25], rtol=1e-6)
+    assert float(ioc.partition_diagnostics(jnp.ones(8), jnp.zeros(8), 0)[1]) == 0.0
+    with pytest.raises(ValueError, match="num_demos"):
+        ioc.partition_diagnostics(jnp.ones(3), jnp.zeros(3), 4)
+    # jit and vmap equal the direct call
+    c2 = jnp.stack([jnp.arange(5.0), -jnp.arange(5.0)])
+    vm = jax.jit(jax.vmap(lambda c: ioc.partition_diagnostics(c, jnp.zeros(5), 2)))(c2)
+    for i in range(2):
+        one = ioc.partition_diagnostics(c2[i], jnp.zeros(5), 2)
+        np.testing.assert_allclose([vm[0][i], vm[1][i]], one, rtol=1e-6)
 
 
 def test_loss_equals_exact_nll_closed_form_partition():
@@ -230,6 +256,8 @@ def test_ioc_update_decreases_loss_and_ignores_invalid_entries():
     new, _, metrics = run(params, opt.init(params), demos=demos, samples=samples,
                           key=jax.random.key(2))
     assert metrics["loss"].shape == (150,)
+    assert metrics["ess"].shape == (150,) and bool(jnp.all((metrics["ess"] >= 1 - 1e-5) & (metrics["ess"] <= 10 + 1e-4)))
+    assert bool(jnp.all((metrics["demo_share"] >= 0) & (metrics["demo_share"] <= 1 + 1e-6)))
     assert all(bool(jnp.all(jnp.isfinite(m))) for m in jax.tree.leaves(metrics))
     assert all(bool(jnp.all(jnp.isfinite(l))) for l in jax.tree.leaves(new))
     after, dcs, scs, cq = (np.asarray(a, np.float64) for a in _evaluate(new, dv, sv, 100.0))

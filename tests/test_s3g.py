@@ -273,7 +273,10 @@ def test_constant_importance_weights(run, steps, demos, poisoned, weights):
     the update lowers that loss."""
     algo = s3g.S3G(poisoned, S3G_CFG, dataclasses.replace(IOC_CFG, importance_weights=weights), demos)
     appended = steps[0]["appended"]
-    rewarded, _ = jax.jit(algo.reward_update)(appended, jax.random.PRNGKey(5))
+    rewarded, m = jax.jit(algo.reward_update)(appended, jax.random.PRNGKey(5))
+    # the partition function's weight diagnostics (means over the update's steps)
+    assert 1 - 1e-5 <= float(m["ess"]) <= IOC_CFG.demo_batch_size + IOC_CFG.sample_batch_size + 1e-4
+    assert (0.0 < float(m["demo_share"]) <= 1.0) if weights == "uniform" else float(m["demo_share"]) == 0.0
     np.testing.assert_array_equal(np.asarray(rewarded.samples.log_q), 0.0)
     np.testing.assert_array_equal(np.asarray(rewarded.demos.log_q), np.float32(0.0 if weights == "uniform" else s3g.EXCLUDED_LOG_Q))
 

@@ -299,7 +299,9 @@ class S3G:
         params, opt_state, m = ioc.ioc_update(
             state.cost_params, state.cost_opt_state, self.optimizer, self.fns, demos, samples, key,
             c.iterations, c.demo_batch_size, c.sample_batch_size, c.mono_weight)
-        metrics = {k: v[-1] for k, v in m.items()}
+        # the loss terms of the last step; the partition function's weight diagnostics averaged
+        # over the update's steps (one minibatch's are noisy)
+        metrics = {k: (jnp.mean(v) if k in ("ess", "demo_share") else v[-1]) for k, v in m.items()}
         return state._replace(cost_params=params, cost_opt_state=opt_state, samples=samples, demos=demos), metrics
 
     @full_precision

@@ -199,6 +199,30 @@ def log_partition(sample_costs: Array, sample_log_q: Array) -> Array:
     return jax.nn.logsumexp(-sample_costs - sample_log_q) - jnp.log(jnp.float32(n))
 
 
+def partition_diagnostics(sample_costs: Array, sample_log_q: Array, num_demos: int) -> tuple[Array, Array]:
+    """How evenly the importance-sampled partition function spreads its weight.
+
+    With w_j = exp(-C_j - log q_j) over the partition set (its first ``num_demos`` entries the
+    demonstrations, as in :func:`loss`): the effective sample size (sum w)^2 / sum w^2 (Kish; 1
+    when one trajectory carries all the weight, Ns when the weights are equal) and the
+    demonstrations' share sum_{j < num_demos} w_j / sum w. Computed in log space.
+
+    Args:
+      sample_costs, sample_log_q: [Ns]; num_demos: static int, 0 <= num_demos <= Ns.
+    Returns:
+      (ess [], demo_share []).
+    """
+    chex.assert_rank([sample_costs, sample_log_q], 1)
+    chex.assert_equal_shape([sample_costs, sample_log_q])
+    if not 0 <= num_demos <= sample_costs.shape[0]:
+        raise ValueError(f"num_demos must be in [0, {sample_costs.shape[0]}] (got {num_demos})")
+    lw = -sample_costs - sample_log_q
+    total = jax.nn.logsumexp(lw)
+    ess = jnp.exp(2.0 * total - jax.nn.logsumexp(2.0 * lw))
+    share = jnp.exp(jax.nn.logsumexp(lw[:num_demos]) - total) if num_demos else jnp.zeros((), lw.dtype)
+    return ess, share
+
+
 def loss(demo_costs: Array, sample_costs: Array, sample_log_q: Array) -> Array:
     """Importance-sampled max-ent IRL negative log-likelihood (paper Eq. 3, per demo).
 
@@ -250,8 +274,10 @@ def _ioc_terms(cost_params: PyTree, cost_fns: CostFns, demos: IOCBatch, samples:
     nll = loss(demo_costs, part_costs, part_log_q)
     mono = monotonic_regularizer(cq)
     total = nll + mono_weight * mono
+    ess, demo_share = partition_diagnostics(jax.lax.stop_gradient(part_costs), part_log_q, nd)
     return total, {"loss": total, "nll": nll, "mono": mono,
-                   "demo_cost": jnp.mean(demo_costs), "sample_cost": jnp.mean(sample_costs)}
+                   "demo_cost": jnp.mean(demo_costs), "sample_cost": jnp.mean(sample_costs),
+                   "ess": ess, "demo_share": demo_share}
 
 
 def ioc_loss(cost_params: PyTree, cost_fns: CostFns, demos: IOCBatch, samples: IOCBatch,
@@ -457,7 +483,8 @@ def ioc_update(cost_params: PyTree, opt_state: PyTree, optimizer: optax.Gradient
       key: PRNG key; num_steps, batch sizes: static ints.
     Returns:
       (cost_params, opt_state, metrics) with metrics "loss", "nll", "mono", "demo_cost",
-      "sample_cost": [num_steps] (minibatch values before each step).
+      "sample_cost", "ess", "demo_share" (:func:`partition_diagnostics` of the step's partition
+      set): [num_steps] (minibatch values before each step).
     """
     chex.assert_rank([demos.valid, samples.valid], 1)
     grad_fn = jax.value_and_grad(_ioc_terms, has_aux=True)
