@@ -28,15 +28,20 @@ from s3g_jax import evaluate as evaluate_lib
 from s3g_jax import train
 
 METHODS = ("rl", "regression", "s3g", "oracle")
+
+
+def _with_ioc(**fields):
+    """A variant's config change: these fields of the IOC config replaced."""
+    return lambda c: dataclasses.replace(c, ioc=dataclasses.replace(c.ioc, **fields))
+
+
 # Ablations run beside the four methods when asked for (--methods ... s3g_uniform): a method with
 # config overrides, kept in its own run directory and its own (paper-less) table column.
-VARIANTS = {"s3g_uniform": ("s3g", lambda c: dataclasses.replace(
-    c, ioc=dataclasses.replace(c.ioc, importance_weights="uniform"))),
+VARIANTS = {"s3g_uniform": ("s3g", _with_ioc(importance_weights="uniform")),
             # the original code's effective weights (reference 4.11.3): samples uniform, demos out of log Z
-            "s3g_original": ("s3g", lambda c: dataclasses.replace(
-                c, ioc=dataclasses.replace(c.ioc, importance_weights="original"))),
+            "s3g_original": ("s3g", _with_ioc(importance_weights="original")),
             # the vision task only: conv features fine-tuned end to end (paper 5.2's second variant)
-            "s3g_finetune": ("s3g", lambda c: dataclasses.replace(c, ioc=dataclasses.replace(c.ioc, train_conv=True)))}
+            "s3g_finetune": ("s3g", _with_ioc(train_conv=True))}
 NAMES = {"rl": "RL policy", "regression": "reward regression", "s3g": "S3G", "oracle": "oracle",
          "s3g_uniform": "S3G, uniform weights",
          "s3g_original": "S3G, the original's weights", "s3g_finetune": "S3G, conv fine-tuned"}
