@@ -231,6 +231,9 @@ def test_vision_iteration_runs_and_shares_the_conv():
     assert img.shape == (2, 2) + task.image_shape + (3,)
     np.testing.assert_array_equal(img, np.broadcast_to(img[:, :1], img.shape))
     assert not np.array_equal(img[0, 0], img[1, 0])  # the targets differ
+    # the first update fitted the policy's mean image (center_images): the conditions' images
+    np.testing.assert_allclose(state.policy.obs_norm.image_mean, img[:, 0].astype(np.float64).mean(0) / 255.0,
+                               atol=1e-6)
 
     def per_row_linearize(policy, var, traj):
         one = lambda x, image: linearize_lib.linearize_jacobian(

@@ -202,6 +202,56 @@ def test_conv_split_trunk_head_equals_full_apply():
     np.testing.assert_allclose(b, a, rtol=1e-6, atol=1e-7)
 
 
+def test_image_mean_centres_the_trunk_input():
+    """fit_obs_normalizer(images=...) keeps the mean image; a policy with it feeds its trunk
+    image / 255 - mean (a NumPy re-derivation through the raw-variables path), in apply, in
+    features_fn and in the head split alike, under jit, vmap and grad; the all-zero mean of a
+    fresh policy is the raw input exactly; the mean is not trainable."""
+    mod = networks.ConvPolicy(out_dim=2, hidden=(6,), num_filters=(3, 4), init_std=0.3)
+    rng = np.random.default_rng(7)
+    imgs = jnp.asarray(rng.integers(0, 256, size=(4, 8, 10, 3)), jnp.uint8)
+    states = _randn(8, (4, 10))
+    params = jax.jit(networks.init_policy, static_argnums=0)(
+        mod, jax.random.key(4), {"image": imgs[0], "state": states[0]})
+    assert params.obs_norm.image_mean.shape == (8, 10, 3)
+    assert float(jnp.abs(params.obs_norm.image_mean).max()) == 0.0
+    apply, feats_fn, head = (networks.make_policy_apply(mod), networks.make_features_fn(mod),
+                             networks.make_head_fn(mod))
+    # the zero mean of a fresh policy: the raw input, bit for bit
+    np.testing.assert_array_equal(np.asarray(feats_fn(params, imgs[1])), np.asarray(feats_fn(params.net, imgs[1])))
+
+    norm = jax.jit(networks.fit_obs_normalizer)(states, images=imgs)
+    mean_np = np.asarray(imgs, np.float64).mean(0) / 255.0
+    np.testing.assert_allclose(norm.image_mean, mean_np, atol=1e-6)
+    assert networks.fit_obs_normalizer(states).image_mean is None
+    p2 = params._replace(obs_norm=norm)
+    np.testing.assert_allclose(networks.center_image(norm, imgs), np.asarray(imgs, np.float64) / 255.0 - mean_np,
+                               atol=1e-6)
+    # the reference input in the same float32 arithmetic (the trunk's hard softmax amplifies rounding)
+    centred = jnp.asarray(np.asarray(imgs, np.float32) / np.float32(255.0) - np.asarray(norm.image_mean))
+
+    @jax.jit
+    def both(p):
+        f = jax.vmap(feats_fn, in_axes=(None, 0))(p, imgs)
+        return (jax.vmap(apply, in_axes=(None, 0))(p, {"image": imgs, "state": states}), f,
+                jax.vmap(head, in_axes=(None, 0, 0))(p, f, states))
+
+    out, f, out_split = both(p2)
+    f_ref = jax.vmap(feats_fn, in_axes=(None, 0))(p2.net, centred)  # raw variables: input as given
+    normed_states = states * norm.scale + norm.bias
+    out_ref = jax.vmap(lambda im, st: mod.apply(p2.net, {"image": im, "state": st}))(centred, normed_states)
+    np.testing.assert_allclose(f, f_ref, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(out, out_ref, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(out_split, out, rtol=1e-5, atol=1e-6)
+    assert float(jnp.abs(f - jax.vmap(feats_fn, in_axes=(None, 0))(params, imgs)).max()) > 1e-4  # it matters
+
+    # gradients reach the network, not the normaliser (frozen and stop-gradient)
+    g = jax.jit(jax.grad(lambda p: jnp.sum(jax.vmap(apply, in_axes=(None, 0))(p, {"image": imgs, "state": states}) ** 2)))(p2)
+    assert float(jnp.abs(g.net["params"]["trunk"]["conv1"]["kernel"]).max()) > 0.0
+    assert float(jnp.abs(g.obs_norm.image_mean).max()) == 0.0
+    assert not any(jax.tree.leaves(networks.trainable_mask(p2).obs_norm))
+
+
 def test_conv2d_equals_flax_conv_values_and_derivatives():
     """Conv2D = flax.linen.Conv(SAME): same parameters at init, the same values bit for bit;
     its patch-form derivative equals lax's (reverse and forward mode) to float32 rounding."""

@@ -100,6 +100,9 @@ class MDGPSConfig:
     # policy_iterations end-to-end steps of every S-step (the original: 5000; 0: none)
     policy_fc_iterations: int = 0
     refit_obs_norm: bool = True  # fit the observation normaliser on the first samples
+    # image policy: the normaliser also takes the mean of those samples' images, which the conv
+    # trunk's input has subtracted (networks.center_image; docs/fidelity.md); False: raw pixels
+    center_images: bool = True
     # sampling
     smooth_noise: bool = True
     noise_sigma: float = 2.0
@@ -419,7 +422,12 @@ class MDGPS:
         if self.uses_net and c.refit_obs_norm:
             flat_state_obs = (traj.obs["state"] if isinstance(traj.obs, dict) else traj.obs)
             flat_state_obs = flat_state_obs.reshape(-1, flat_state_obs.shape[-1])
-            norm = networks.fit_obs_normalizer(flat_state_obs)
+            images = None
+            if isinstance(traj.obs, dict) and c.center_images:
+                images = traj.obs["image"].reshape((-1,) + traj.obs["image"].shape[2:])  # [M N, H, W, C]
+            norm = networks.fit_obs_normalizer(flat_state_obs, images=images)
+            if isinstance(traj.obs, dict) and not c.center_images:
+                norm = norm._replace(image_mean=policy.obs_norm.image_mean)
             norm = jax.tree.map(lambda new, old: jnp.where(first, new, old), norm, policy.obs_norm)
             policy = policy._replace(obs_norm=norm)
 

@@ -34,6 +34,7 @@ from s3g_jax import rollout
 from s3g_jax.algo import mdgps
 from s3g_jax.envs.base import Task
 from s3g_jax.linalg import full_precision
+from s3g_jax.policy import networks
 from s3g_jax.reward import cost_net, ioc
 from s3g_jax.types import LinearGaussianPolicy, NetworkPolicy, Trajectories
 
@@ -158,9 +159,13 @@ def trajectory_reward_obs(task: Task, x: Array, context: Array):
 
 def image_context(traj: Trajectories, policy=None) -> Array:
     """Per-condition context of a vision reward that fine-tunes its own trunk: each MDP's t = 0
-    image [M, H, W, 3] (the ``context_fn`` signature; ``policy`` is not used)."""
-    del policy
-    return traj.obs["image"][:, 0]
+    image [M, H, W, 3] (the ``context_fn`` signature), centred as the network ``policy`` centres
+    its input (``networks.center_image``: the reward's trunk is a copy of that policy's), or as
+    given without a policy."""
+    images = traj.obs["image"][:, 0]
+    if isinstance(policy, networks.PolicyParams):
+        images = networks.center_image(policy.obs_norm, images)
+    return images
 
 
 def _flat(tree):

@@ -8,8 +8,10 @@ The normaliser is not trained: :func:`trainable_mask` marks it frozen, the
 S-step (``s3g_jax.policy.distill``) neither updates nor weight-decays it, and
 ``apply_fn`` stops gradients through it. As in the original code it is computed
 once, at the first S-step, with :func:`fit_obs_normalizer`
-(scale = 1 / max(std, 1e-3), bias = -mean * scale), and for the image policy it
-acts on the robot-state part only.
+(scale = 1 / max(std, 1e-3), bias = -mean * scale) on the robot-state part; for the
+image policy it also holds the mean of those first samples' images, which the conv trunk's
+input has subtracted (:func:`center_image`; all zeros, the original's raw pixels, when not
+fitted).
 
 Initialisation follows the original: weights N(0, 0.01^2), biases 0, so a fresh
 policy outputs nearly zero actions.
@@ -220,7 +222,8 @@ class ConvTrunk(nn.Module):
     ReLU, then :func:`spatial_softmax`. 15 filters each gives 30 feature points.
     Weights N(0, init_std^2), biases 0 (original). The image enters as
     ``input_scale * as_float_image(image)``: with the default 255 the conv stack sees raw pixel
-    values, as the original's did. The scale matters at initialisation: the three bias-free
+    values, as the original's did (a policy's :class:`ObsNormalizer` first subtracts its mean
+    image, :func:`center_image`, so a float image with negative values arrives here). The scale matters at initialisation: the three bias-free
     ReLU layers are linear in it, so with N(0, 0.01^2) weights on [0, 1] pixels the spatial
     softmax's logits are about 5e-4 and the feature points vary over the images by about 1e-6
     (the network starts blind to the target), on raw pixels by about 255 times more. The layers are :class:`Conv2D`
@@ -288,10 +291,16 @@ class ConvPolicy(nn.Module):
 
 
 class ObsNormalizer(NamedTuple):
-    """obs_n = obs * scale + bias (elementwise). scale, bias: [dO] (robot-state dims)."""
+    """obs_n = obs * scale + bias (elementwise) on the robot-state dims; an image policy's
+    image enters its conv trunk as image - image_mean (:func:`center_image`).
+
+    scale, bias: [dO] (robot-state dims); image_mean: [H, W, C] in [0, 1] pixel units (an
+    image policy's), or None (no image).
+    """
 
     scale: Array
     bias: Array
+    image_mean: Optional[Array] = None
 
 
 class PolicyParams(NamedTuple):
@@ -301,31 +310,56 @@ class PolicyParams(NamedTuple):
     obs_norm: ObsNormalizer
 
 
-def identity_normalizer(dim: int) -> ObsNormalizer:
-    return ObsNormalizer(jnp.ones((dim,), jnp.float32), jnp.zeros((dim,), jnp.float32))
+def identity_normalizer(dim: int, image_shape: Optional[Sequence[int]] = None) -> ObsNormalizer:
+    """The normaliser that changes nothing: scale 1, bias 0 on [dim] state dims and, with
+    ``image_shape`` [H, W, C], an all-zero image mean."""
+    image_mean = None if image_shape is None else jnp.zeros(tuple(image_shape), jnp.float32)
+    return ObsNormalizer(jnp.ones((dim,), jnp.float32), jnp.zeros((dim,), jnp.float32), image_mean)
 
 
-def fit_obs_normalizer(obs: Array, min_std: float = 1e-3) -> ObsNormalizer:
-    """Normaliser from a batch of flat observations (original, computed once).
+def fit_obs_normalizer(obs: Array, min_std: float = 1e-3, images: Optional[Array] = None) -> ObsNormalizer:
+    """Normaliser from a batch of observations (original, computed once).
 
     Args:
-      obs: [B, dO] (for the image policy: the "state" entries only).
+      obs: [B, dO] flat observations (for the image policy: the "state" entries only).
+      images: optional [K, H, W, C] images (uint8, or float in [0, 1]) of the image policy.
     Returns:
-      ObsNormalizer with scale = 1 / max(std, min_std), bias = -mean * scale, each [dO].
+      ObsNormalizer with scale = 1 / max(std, min_std), bias = -mean * scale, each [dO], and
+      image_mean = the mean image [H, W, C] in [0, 1] units (None without ``images``).
     """
     chex.assert_rank(obs, 2)
     obs = jnp.asarray(obs, jnp.float32)
     scale = 1.0 / jnp.maximum(jnp.std(obs, axis=0), min_std)
     bias = -jnp.mean(obs, axis=0) * scale
-    return ObsNormalizer(scale, bias)
+    image_mean = None
+    if images is not None:
+        chex.assert_rank(images, 4)
+        image_mean = jnp.mean(as_float_image(images), axis=0)
+    return ObsNormalizer(scale, bias, image_mean)
+
+
+def center_image(norm: ObsNormalizer, image: Array) -> Array:
+    """The conv trunk's input: ``image`` [..., H, W, C] minus ``norm.image_mean`` in [0, 1]
+    pixel units (a float image), or ``image`` unchanged when the normaliser has no image mean.
+
+    The images of one task differ only where the MDPs differ (the vision reacher: its target);
+    with their mean subtracted the static scene is gone from the input, so the trunk's filters
+    respond to what varies (docs/fidelity.md, "vision policy input").
+    """
+    if norm.image_mean is None:
+        return image
+    return as_float_image(image) - jax.lax.stop_gradient(norm.image_mean)
 
 
 def normalize_obs(norm: ObsNormalizer, obs: PyTree) -> PyTree:
-    """Apply ``norm`` to a flat observation [dO] or to the "state" of a dict observation."""
+    """Apply ``norm`` to a flat observation [dO], or to a dict observation's "state" and (with
+    an image mean) its "image" (:func:`center_image`)."""
     norm = jax.lax.stop_gradient(norm)
     if isinstance(obs, dict):
         out = dict(obs)
         out["state"] = jnp.asarray(obs["state"], jnp.float32) * norm.scale + norm.bias
+        if "image" in obs:
+            out["image"] = center_image(norm, obs["image"])
         return out
     return jnp.asarray(obs, jnp.float32) * norm.scale + norm.bias
 
@@ -341,7 +375,8 @@ def init_policy(module: nn.Module, key: Array, example_obs: PyTree,
     """Initialise a policy from ONE example observation (flat [dO] or an image dict)."""
     net = module.init(key, example_obs)
     if obs_norm is None:
-        obs_norm = identity_normalizer(_state_dim(example_obs))
+        image_shape = jnp.shape(example_obs["image"]) if isinstance(example_obs, dict) else None
+        obs_norm = identity_normalizer(_state_dim(example_obs), image_shape)
     return PolicyParams(net, obs_norm)
 
 
@@ -366,12 +401,17 @@ def make_policy_apply(module: nn.Module) -> Callable[[PolicyParams, PyTree], Arr
 
 @dataclasses.dataclass(frozen=True)
 class FeaturesApply:
-    """features(params, image [H, W, 3]) -> [2 * filters] of a :class:`ConvPolicy`."""
+    """features(params, image [H, W, 3]) -> [2 * filters] of a :class:`ConvPolicy`; with
+    ``params`` a :class:`PolicyParams` the image is first centred by its normaliser
+    (:func:`center_image`), as the policy itself sees it; raw flax variables take it as given."""
 
     module: nn.Module
 
     def __call__(self, params: PyTree, image: Array) -> Array:
-        net = params.net if isinstance(params, PolicyParams) else params
+        if isinstance(params, PolicyParams):  # the image as the policy sees it (center_image)
+            image, net = center_image(params.obs_norm, image), params.net
+        else:
+            net = params
         return self.module.apply(net, image, method=type(self.module).features)
 
 
