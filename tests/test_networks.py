@@ -174,15 +174,21 @@ def test_conv_policy_sees_the_target_at_initialisation():
     assert spreads[1.0] < 2e-5, spreads  # the former [0, 1] input: almost blind
 
 
+def _small_conv_policy(seed, key, n=3):
+    """A small conv policy on n random uint8 8x10 images and states: (module, images [n, 8, 10, 3],
+    states [n, 10], freshly initialised PolicyParams)."""
+    mod = networks.ConvPolicy(out_dim=2, hidden=(6,), num_filters=(3, 4), init_std=0.3)
+    imgs = jnp.asarray(np.random.default_rng(seed).integers(0, 256, size=(n, 8, 10, 3)), jnp.uint8)
+    states = _randn(seed + 1, (n, 10))
+    params = jax.jit(networks.init_policy, static_argnums=0)(
+        mod, jax.random.key(key), {"image": imgs[0], "state": states[0]})
+    return mod, imgs, states, params
+
+
 def test_conv_split_trunk_head_equals_full_apply():
     """head(p, features(p, image), state) is the full apply (same ops: identical eagerly,
     equal to float32 rounding when jitted and vmapped); the normaliser acts in the head."""
-    mod = networks.ConvPolicy(out_dim=2, hidden=(6,), num_filters=(3, 4), init_std=0.3)
-    rng = np.random.default_rng(3)
-    imgs = jnp.asarray(rng.integers(0, 256, size=(3, 8, 10, 3)), jnp.uint8)
-    states = _randn(4, (3, 10))
-    params = jax.jit(networks.init_policy, static_argnums=0)(
-        mod, jax.random.key(2), {"image": imgs[0], "state": states[0]})
+    mod, imgs, states, params = _small_conv_policy(3, 2)
     params = params._replace(obs_norm=networks.ObsNormalizer(_randn(5, (10,)), _randn(6, (10,))))
     apply, feats_fn, head = (networks.make_policy_apply(mod), networks.make_features_fn(mod),
                              networks.make_head_fn(mod))
@@ -207,12 +213,7 @@ def test_image_mean_centres_the_trunk_input():
     image / 255 - mean (a NumPy re-derivation through the raw-variables path), in apply, in
     features_fn and in the head split alike, under jit, vmap and grad; the all-zero mean of a
     fresh policy is the raw input exactly; the mean is not trainable."""
-    mod = networks.ConvPolicy(out_dim=2, hidden=(6,), num_filters=(3, 4), init_std=0.3)
-    rng = np.random.default_rng(7)
-    imgs = jnp.asarray(rng.integers(0, 256, size=(4, 8, 10, 3)), jnp.uint8)
-    states = _randn(8, (4, 10))
-    params = jax.jit(networks.init_policy, static_argnums=0)(
-        mod, jax.random.key(4), {"image": imgs[0], "state": states[0]})
+    mod, imgs, states, params = _small_conv_policy(7, 4, n=4)
     assert params.obs_norm.image_mean.shape == (8, 10, 3)
     assert float(jnp.abs(params.obs_norm.image_mean).max()) == 0.0
     apply, feats_fn, head = (networks.make_policy_apply(mod), networks.make_features_fn(mod),
