@@ -223,10 +223,11 @@ class ConvTrunk(nn.Module):
     Weights N(0, init_std^2), biases 0 (original). The image enters as
     ``input_scale * as_float_image(image)``: with the default 255 the conv stack sees raw pixel
     values, as the original's did (a policy's :class:`ObsNormalizer` first subtracts its mean
-    image, :func:`center_image`, so a float image with negative values arrives here). The scale matters at initialisation: the three bias-free
-    ReLU layers are linear in it, so with N(0, 0.01^2) weights on [0, 1] pixels the spatial
-    softmax's logits are about 5e-4 and the feature points vary over the images by about 1e-6
-    (the network starts blind to the target), on raw pixels by about 255 times more. The layers are :class:`Conv2D`
+    image, :func:`center_image`, so a float image with negative values arrives here). The
+    scale matters at initialisation: the three bias-free ReLU layers are linear in it, so with
+    N(0, 0.01^2) weights on [0, 1] pixels the spatial softmax's logits are about 5e-4 and the
+    feature points vary over the images by about 1e-6 (the network starts blind to the
+    target), on raw pixels by about 255 times more. The layers are :class:`Conv2D`
     (``flax.linen.Conv``'s parameters and values, a gradient that is fast inside loops).
     """
 
@@ -344,7 +345,7 @@ def center_image(norm: ObsNormalizer, image: Array) -> Array:
 
     The images of one task differ only where the MDPs differ (the vision reacher: its target);
     with their mean subtracted the static scene is gone from the input, so the trunk's filters
-    respond to what varies (docs/fidelity.md, "vision policy input").
+    respond to what varies (docs/fidelity.md, "image input (vision policy)").
     """
     if norm.image_mean is None:
         return image
