@@ -422,11 +422,11 @@ class MDGPS:
         if self.uses_net and c.refit_obs_norm:
             flat_state_obs = (traj.obs["state"] if isinstance(traj.obs, dict) else traj.obs)
             flat_state_obs = flat_state_obs.reshape(-1, flat_state_obs.shape[-1])
-            images = None
+            images = None  # [M N, H, W, C]: the image policy's mean image is fitted too
             if isinstance(traj.obs, dict) and c.center_images:
-                images = traj.obs["image"].reshape((-1,) + traj.obs["image"].shape[2:])  # [M N, H, W, C]
+                images = traj.obs["image"].reshape((-1,) + traj.obs["image"].shape[2:])
             norm = networks.fit_obs_normalizer(flat_state_obs, images=images)
-            if isinstance(traj.obs, dict) and not c.center_images:
+            if images is None:  # no image, or raw pixels: keep the policy's (None, or all zeros)
                 norm = norm._replace(image_mean=policy.obs_norm.image_mean)
             norm = jax.tree.map(lambda new, old: jnp.where(first, new, old), norm, policy.obs_norm)
             policy = policy._replace(obs_norm=norm)
