@@ -9,7 +9,8 @@ from experiments.base import ExperimentConfig, RegressionConfig
 # ref 2.4, cheetah_hop: 30 iterations x 20 = 600 (Table 2; the demos came from iteration 30).
 # min_step_mult 0.3 where the original has 0.1: the multiplier reaches its floor within 3 to 5
 # iterations in every seed, and at 0.1 (a KL of 20 per iteration) 2 of 12 seeds never learned to
-# clear the labeled wall; at 0.3 all 12 did (docs/fidelity.md).
+# clear the labeled wall; at 0.3 all 12 did on the earlier model. On the current one about one
+# seed in four misses it at 0.3 and at 1.0 alike (9 of 12 each, docs/fidelity.md).
 RL = MDGPSConfig(
     mode="traj_opt", iterations=30, num_samples=20, kl_step=1.0, min_step_mult=0.3, max_step_mult=10.0,
     entropy_weight=1.0, init="lqr", init_gains=0.0, init_var=1e-2,
