@@ -6,18 +6,21 @@ from s3g_jax.algo.s3g import IOCConfig
 
 from experiments.base import ExperimentConfig, RegressionConfig
 
-# ref 2.4, cheetah_hop: 30 iterations x 20 = 600 (Table 2; the demos came from iteration 30).
-# min_step_mult 0.3 where the original has 0.1: the multiplier reaches its floor within 3 to 5
-# iterations in every seed, and at 0.1 (a KL of 20 per iteration) 2 of 12 seeds never learned to
-# clear the labeled wall; at 0.3 all 12 did on the earlier model. On the current one about one
-# seed in four misses it at 0.3 and at 1.0 alike (9 of 12 each, docs/fidelity.md).
+# ref 2.4, cheetah_hop: 600 samples (Table 2; the original's branch config has 60 x 20, the demos
+# came from its iteration 30). Here 20 iterations x 30 samples: with 20 samples per iteration the
+# per-step regression of x' on [x; u] (24 inputs and a bias) is underdetermined and leans on the
+# GMM prior; with 30 the mean controller clears the labeled wall in 12 of 12 seeds (30 x 20: 9 of
+# 12), docs/fidelity.md. min_step_mult 0.3 where the original has 0.1: the multiplier reaches its
+# floor within a few iterations in every seed, and at 0.1 (a KL of 20 per iteration) 2 of 12 seeds
+# never learned to clear the labeled wall on an earlier model.
 RL = MDGPSConfig(
-    mode="traj_opt", iterations=30, num_samples=20, kl_step=1.0, min_step_mult=0.3, max_step_mult=10.0,
+    mode="traj_opt", iterations=20, num_samples=30, kl_step=1.0, min_step_mult=0.3, max_step_mult=10.0,
     entropy_weight=1.0, init="lqr", init_gains=0.0, init_var=1e-2,
-    dyn_max_clusters=20, dyn_min_samples_per_cluster=40, dyn_max_samples=20, dyn_em_iters=20)
+    dyn_max_clusters=20, dyn_min_samples_per_cluster=40, dyn_max_samples=30, dyn_em_iters=20)
 
 # ref 2.4, cheetah_hop_ioc at the paper-era commit: 70 x 20 = 1400 (Table 2)
-S3G = MDGPSConfig(**{**RL.__dict__, "iterations": 70, "kl_step": 0.1, "min_step_mult": 1.0})
+S3G = MDGPSConfig(**{**RL.__dict__, "iterations": 70, "num_samples": 20, "dyn_max_samples": 20,
+                     "kl_step": 0.1, "min_step_mult": 1.0})
 
 CONFIG = ExperimentConfig(
     task="cheetah_jump",
