@@ -9,7 +9,7 @@ from experiments.base import ExperimentConfig, RegressionConfig
 # ref 2.4, cheetah_hop: 600 samples (Table 2; the original's branch config has 60 x 20, the demos
 # came from its iteration 30). Here 20 iterations x 30 samples: with 20 samples per iteration the
 # per-step regression of x' on [x; u] (24 inputs and a bias) is underdetermined and leans on the
-# GMM prior; with 30 the mean controller clears the labeled wall in 12 of 12 seeds (30 x 20: 9 of
+# GMM prior; with 30 the mean controller clears the labeled wall in 14 of 15 runs (30 x 20: 9 of
 # 12), docs/fidelity.md. min_step_mult 0.3 where the original has 0.1: the multiplier reaches its
 # floor within a few iterations in every seed, and at 0.1 (a KL of 20 per iteration) 2 of 12 seeds
 # never learned to clear the labeled wall on an earlier model.
