@@ -40,11 +40,13 @@ def _with_ioc(**fields):
 VARIANTS = {"s3g_uniform": ("s3g", _with_ioc(importance_weights="uniform")),
             # the original code's effective weights (reference 4.11.3): samples uniform, demos out of log Z
             "s3g_original": ("s3g", _with_ioc(importance_weights="original")),
+            "s3g_original_demos": ("s3g", _with_ioc(importance_weights="original_demos")),
             # the vision task only: conv features fine-tuned end to end (paper 5.2's second variant)
             "s3g_finetune": ("s3g", _with_ioc(train_conv=True))}
 NAMES = {"rl": "RL policy", "regression": "reward regression", "s3g": "S3G", "oracle": "oracle",
          "s3g_uniform": "S3G, uniform weights",
-         "s3g_original": "S3G, the original's weights", "s3g_finetune": "S3G, conv fine-tuned"}
+         "s3g_original": "S3G, the original's weights",
+         "s3g_original_demos": "S3G, the original's weights, demos in Z", "s3g_finetune": "S3G, conv fine-tuned"}
 
 
 def _columns(present):
@@ -372,7 +374,7 @@ def write_outputs(all_results, out_dir, seeds, wall, jobs=1, echo=True, timeline
     os.makedirs(out_dir, exist_ok=True)
     cols = _columns({m for _, results, _ in all_results.values() for m in results if results[m]})
     rows = _header(cols)
-    summary = {}
+    summary, labeled = {}, {}
     for task_name, (config, results, _) in all_results.items():
         summary[task_name] = {}
         for m in results:
@@ -382,6 +384,11 @@ def write_outputs(all_results, out_dir, seeds, wall, jobs=1, echo=True, timeline
             summary[task_name][m] = {"mean": float(np.mean(per_seed)), "std": float(np.std(per_seed)),
                                      "per_seed": per_seed, "seeds": [r.get("seed") for r in results[m]]}
         rows.append(f"| {task_name} | " + " | ".join(_cells(task_name, cols, summary[task_name].get)) + " |")
+        rl_runs = results.get("rl") or []
+        if rl_runs and all("labeled" in r for r in rl_runs):  # issue bar of the RL policy: its labeled MDPs
+            per_seed = [100 * float(np.mean(r["labeled"])) for r in rl_runs]
+            labeled[task_name] = {"mean": float(np.mean(per_seed)), "per_seed": per_seed,
+                                  "seeds": [r.get("seed") for r in rl_runs]}
         if plot is None or task_name in plot:
             plot_figure3(task_name, config, results, os.path.join(out_dir, f"{figure_stem}_{task_name}.png"))
     text = [
@@ -398,11 +405,16 @@ def write_outputs(all_results, out_dir, seeds, wall, jobs=1, echo=True, timeline
          + (f", {jobs} jobs at a time." if jobs > 1 else ".") if wall is not None
          else "Built from finished run directories, without training (`--collect`, `--reevaluate`)."),
     ]
+    if labeled:
+        text += ["", "The RL policy in its own labeled MDPs, the same evaluation, per seed and mean:", "",
+                 "| task | per seed | mean |", "|---|---|---|"]
+        text += [f"| {t} | {' / '.join(f'{v:.0f}' for v in d['per_seed'])} % | {d['mean']:.0f} % |"
+                 for t, d in labeled.items()]
     with open(os.path.join(out_dir, f"{stem}.md"), "w") as f:
         f.write("\n".join(text) + "\n")
     with open(os.path.join(out_dir, f"{stem}.json"), "w") as f:
         doc = {"seeds": list(seeds), "summary": summary, "wall_seconds": wall, "jobs": jobs, "partial": partial,
-               "machine": _machine() if wall is not None else None, "metric": metric}
+               "machine": _machine() if wall is not None else None, "metric": metric, "rl_labeled": labeled}
         if timeline is not None:
             doc["jobs_timeline"] = list(timeline)
         json.dump(doc, f, indent=1)
@@ -546,19 +558,22 @@ def _trial_eval(run_dir, num_trials, rollouts_per_trial):
     if os.path.exists(path):
         with open(path) as f:
             doc = json.load(f)
-        if {k: doc.get(k) for k in want} == want:
+        if {k: doc.get(k) for k in want} == want and "labeled" in doc:  # older files: no labeled rates
             return doc
     result = train.load_run(run_dir)
     if result.iterations_done < result.trainer.iterations:
         raise SystemExit(f"{run_dir}: not finished ({result.iterations_done} of {result.trainer.iterations} "
                          f"iterations); finish it first (s3g run --resume)")
     part = result.trainer.config.part(result.method)
+    fn = jax.jit(lambda params, pol, k: evaluate_lib.trial_success(result.task, params, pol, k, num_trials,
+                                                                   tuple(rollouts_per_trial), part.backend,
+                                                                   part.smooth_noise))
     params = result.task.test_sweep()
-    fn = jax.jit(lambda pol, k: evaluate_lib.trial_success(result.task, params, pol, k, num_trials,
-                                                           tuple(rollouts_per_trial), part.backend,
-                                                           part.smooth_noise))
-    rates = fn(result.policy, jax.random.PRNGKey(20_000 + result.seed))
+    key = jax.random.PRNGKey(20_000 + result.seed)
+    rates = fn(params, result.policy, key)
+    labeled = fn(result.task.labeled(), result.policy, jax.random.fold_in(key, 1))
     doc = {**want, "test": {str(n): np.asarray(v).tolist() for n, v in rates.items()},
+           "labeled": {str(n): np.asarray(v).tolist() for n, v in labeled.items()},
            "test_values": np.asarray(result.task.plot_value(params)).tolist()}
     with open(path, "w") as f:
         json.dump(doc, f, indent=1)
@@ -575,7 +590,8 @@ def reevaluate(runs_dir, out_dir, tasks=None, num_trials=20, rollouts_per_trial=
                 for m, runs in by_m.items()} for t, by_m in found.items()}
     seeds = _seeds_found(found)
     for n in rollouts_per_trial:
-        all_results = {t: (experiments.get(t), {m: [{"test": d["test"][str(n)], "test_values": d["test_values"],
+        all_results = {t: (experiments.get(t), {m: [{"test": d["test"][str(n)], "labeled": d["labeled"][str(n)],
+                                                     "test_values": d["test_values"],
                                                      "seed": seed} for seed, d in runs]
                                                 for m, runs in by_m.items()}, {})
                        for t, by_m in docs.items()}

@@ -265,25 +265,35 @@ def test_reward_update_lowers_the_ioc_loss(run, steps):
             np.testing.assert_array_equal(np.asarray(arc.log_q)[~valid], 0.0)
 
 
-@pytest.mark.parametrize("weights", ["uniform", "original"])
+@pytest.mark.parametrize("weights", ["uniform", "original", "original_demos"])
 def test_constant_importance_weights(run, steps, demos, poisoned, weights):
     """importance_weights="uniform": log q stays 0 for every trajectory (the partition function
     is an unweighted mean over demos and samples); "original": 0 for the policy samples and the
-    demos out of the partition function (an unweighted mean over the samples alone). In both
-    the update lowers that loss."""
+    demos out of the partition function (an unweighted mean over the samples alone);
+    "original_demos": 0 for the policy samples, the demos their log q under the mixture of
+    every proposal. In each the update lowers that loss."""
     algo = s3g.S3G(poisoned, S3G_CFG, dataclasses.replace(IOC_CFG, importance_weights=weights), demos)
     appended = steps[0]["appended"]
     rewarded, m = jax.jit(algo.reward_update)(appended, jax.random.PRNGKey(5))
     # the partition function's weight diagnostics (means over the update's steps)
     assert 1 - 1e-5 <= float(m["ess"]) <= IOC_CFG.demo_batch_size + IOC_CFG.sample_batch_size + 1e-4
-    assert (0.0 < float(m["demo_share"]) <= 1.0) if weights == "uniform" else float(m["demo_share"]) == 0.0
+    if weights == "original":
+        assert float(m["demo_share"]) == 0.0
+    else:
+        assert 0.0 <= float(m["demo_share"]) <= 1.0
     np.testing.assert_array_equal(np.asarray(rewarded.samples.log_q), 0.0)
-    np.testing.assert_array_equal(np.asarray(rewarded.demos.log_q), np.float32(0.0 if weights == "uniform" else s3g.EXCLUDED_LOG_Q))
+    terms = _archive_terms(algo.fns, rewarded.cost_params, rewarded)
+    dv = np.asarray(rewarded.demos.valid)
+    want_demo_lq = {"uniform": np.zeros(dv.shape, np.float32), "original": np.full(dv.shape, s3g.EXCLUDED_LOG_Q, np.float32),
+                    "original_demos": np.where(dv, np.asarray(terms[2]), 0.0)}[weights]
+    np.testing.assert_allclose(np.where(dv, np.asarray(rewarded.demos.log_q), 0.0) if weights == "original_demos"
+                               else np.asarray(rewarded.demos.log_q), want_demo_lq, rtol=1e-5)
 
     def constant_weight_loss(params):
         dv, sv = np.asarray(appended.demos.valid), np.asarray(appended.samples.valid)
-        cd, cs, _, _, quad = (np.asarray(a, np.float64) for a in _archive_terms(algo.fns, params, rewarded))
-        z = -np.concatenate([cd[dv], cs[sv]]) if weights == "uniform" else -cs[sv]
+        cd, cs, lqd, _, quad = (np.asarray(a, np.float64) for a in _archive_terms(algo.fns, params, rewarded))
+        z = {"uniform": lambda: -np.concatenate([cd[dv], cs[sv]]), "original": lambda: -cs[sv],
+             "original_demos": lambda: -np.concatenate([cd[dv] + lqd[dv], cs[sv]])}[weights]()
         slope = quad[dv][:, 2:] - quad[dv][:, 1:-1]
         mono = np.mean(np.sum(0.5 * np.maximum(slope + 1.0, 0.0) ** 2, axis=1)) * IOC_CFG.demo_batch_size
         return np.mean(cd[dv]) + np.log(np.mean(np.exp(z - z.max()))) + z.max() + IOC_CFG.mono_weight * mono

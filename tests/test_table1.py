@@ -56,6 +56,14 @@ def test_parallel_jobs_match_the_sequential_run_and_name_failed_jobs(tmp_path, m
         assert all(v in (0.0, 0.5, 1.0) for v in one + two) and all(b >= a for a, b in zip(one, two))
         assert t1["summary"]["reacher_mass"][m]["per_seed"] == pytest.approx([100 * sum(one) / len(one)])
         assert t2["summary"]["reacher_mass"][m]["per_seed"] == pytest.approx([100 * sum(two) / len(two)])
+    # the RL policy in its own labeled MDPs, by the same protocol (issue bar of the RL policy)
+    d = json.load(open(os.path.join(seq, "runs", "reacher_mass", "seed0", "rl", table1.TRIALS_FILE)))
+    lab = d["labeled"]["1"]
+    assert len(lab) == len(_evals(os.path.join(seq, "runs"), "reacher_mass", "rl")["labeled"])
+    assert t1["rl_labeled"]["reacher_mass"]["per_seed"] == pytest.approx([100 * sum(lab) / len(lab)])
+    assert s["rl_labeled"]["reacher_mass"]["per_seed"] == pytest.approx(
+        [100 * sum(_evals(os.path.join(seq, "runs"), "reacher_mass", "rl")["labeled"]) / len(lab)])
+    assert "in its own labeled MDPs" in open(os.path.join(seq, "trials", "table1_trials2.md")).read()
     assert "any of its 2 noisy rollouts" in open(os.path.join(seq, "trials", "table1_trials2.md")).read()
     assert os.path.getsize(os.path.join(seq, "trials", "figure3_trials2_reacher_mass.png")) > 0
     # a second call reads the stored evaluations (no run is loaded again)

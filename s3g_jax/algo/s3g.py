@@ -41,7 +41,7 @@ from s3g_jax.types import LinearGaussianPolicy, NetworkPolicy, Trajectories
 Array = jax.Array
 
 
-IMPORTANCE_WEIGHTS = ("mixture", "uniform", "original")
+IMPORTANCE_WEIGHTS = ("mixture", "uniform", "original", "original_demos")
 
 # log q given to the demonstrations under importance_weights="original": far above any cost, so
 # that exp(-C - log q) is 0 and they leave the partition function (finite: no inf arithmetic).
@@ -67,7 +67,10 @@ class IOCConfig:
     # "original": what the original code's weights effectively were from its third iteration on
     # (reference 4.11.3): every policy sample the same weight, and the demonstrations, whose
     # log q under the near-deterministic demo controller is hundreds of nats above the samples',
-    # out of the partition function (log Z over the policy samples alone). Long horizons make
+    # out of the partition function (log Z over the policy samples alone);
+    # "original_demos": every policy sample the same weight (log q = 0) as in "original", but the
+    # demonstrations keep their log q under the mixture, as the original's code kept them in
+    # log Z with their own (large) log q, so they barely enter it, yet bound it. Long horizons make
     # the mixture weights degenerate (one trajectory carries nearly all the weight), see
     # docs/fidelity.md.
     importance_weights: str = "mixture"
@@ -290,12 +293,15 @@ class S3G:
         rounding), the few demos are re-evaluated under every proposal.
         """
         c = self.ioc_config
-        if c.importance_weights == "mixture":
-            M, N = self.algo.M, self.algo.config.num_samples
-            new = state.num_proposals - M + jnp.arange(M, dtype=jnp.int32)
-            samples = ioc.update_log_q(state.samples, state.proposals, state.proposal_counts, new, M * N)
+        M, N = self.algo.M, self.algo.config.num_samples
+        new = state.num_proposals - M + jnp.arange(M, dtype=jnp.int32)
+        if c.importance_weights in ("mixture", "original_demos"):  # the demos' log q under the mixture
             demos = ioc.update_log_q(state.demos, state.proposals, state.proposal_counts, new,
                                      state.demos.valid.shape[0])
+        if c.importance_weights == "mixture":
+            samples = ioc.update_log_q(state.samples, state.proposals, state.proposal_counts, new, M * N)
+        elif c.importance_weights == "original_demos":  # log q = 0 for the policy samples
+            samples = state.samples
         elif c.importance_weights == "uniform":  # log q = 0 for every trajectory
             samples, demos = state.samples, state.demos
         else:  # "original": log q = 0 for the policy samples, the demos out of log Z
