@@ -367,6 +367,11 @@ class JobsFailed(RuntimeError):
 MEAN_METRIC = "each policy evaluated (its mean) in every MDP of the test sweep"
 
 
+def _percent_per_seed(runs, key):
+    """Success in percent of each run's ``key`` MDPs (its eval dict's per-MDP rates)."""
+    return [100 * float(np.mean(r[key])) for r in runs]
+
+
 def write_outputs(all_results, out_dir, seeds, wall, jobs=1, echo=True, timeline=None, partial=False, plot=None,
                   metric=MEAN_METRIC, stem="table1", figure_stem="figure3"):
     """``stem``.md, ``stem``.json and the Figure 3 plots of ``plot`` (a set of task names; None: every
@@ -380,13 +385,13 @@ def write_outputs(all_results, out_dir, seeds, wall, jobs=1, echo=True, timeline
         for m in results:
             if not results[m]:
                 continue
-            per_seed = [100 * float(np.mean(r["test"])) for r in results[m]]
+            per_seed = _percent_per_seed(results[m], "test")
             summary[task_name][m] = {"mean": float(np.mean(per_seed)), "std": float(np.std(per_seed)),
                                      "per_seed": per_seed, "seeds": [r.get("seed") for r in results[m]]}
         rows.append(f"| {task_name} | " + " | ".join(_cells(task_name, cols, summary[task_name].get)) + " |")
         rl_runs = results.get("rl") or []
         if rl_runs and all("labeled" in r for r in rl_runs):  # issue bar of the RL policy: its labeled MDPs
-            per_seed = [100 * float(np.mean(r["labeled"])) for r in rl_runs]
+            per_seed = _percent_per_seed(rl_runs, "labeled")
             labeled[task_name] = {"mean": float(np.mean(per_seed)), "per_seed": per_seed,
                                   "seeds": [r.get("seed") for r in rl_runs]}
         if plot is None or task_name in plot:

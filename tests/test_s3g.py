@@ -282,12 +282,13 @@ def test_constant_importance_weights(run, steps, demos, poisoned, weights):
     else:
         assert 0.0 <= float(m["demo_share"]) <= 1.0
     np.testing.assert_array_equal(np.asarray(rewarded.samples.log_q), 0.0)
-    terms = _archive_terms(algo.fns, rewarded.cost_params, rewarded)
-    dv = np.asarray(rewarded.demos.valid)
-    want_demo_lq = {"uniform": np.zeros(dv.shape, np.float32), "original": np.full(dv.shape, s3g.EXCLUDED_LOG_Q, np.float32),
-                    "original_demos": np.where(dv, np.asarray(terms[2]), 0.0)}[weights]
-    np.testing.assert_allclose(np.where(dv, np.asarray(rewarded.demos.log_q), 0.0) if weights == "original_demos"
-                               else np.asarray(rewarded.demos.log_q), want_demo_lq, rtol=1e-5)
+    demo_log_q = np.asarray(rewarded.demos.log_q)
+    if weights == "original_demos":  # the valid demos: their mixture log q (a full recomputation)
+        dv = np.asarray(rewarded.demos.valid)
+        mixture = np.asarray(_archive_terms(algo.fns, rewarded.cost_params, rewarded)[2])
+        np.testing.assert_allclose(demo_log_q[dv], mixture[dv], rtol=1e-5)
+    else:
+        np.testing.assert_array_equal(demo_log_q, np.float32(0.0 if weights == "uniform" else s3g.EXCLUDED_LOG_Q))
 
     def constant_weight_loss(params):
         dv, sv = np.asarray(appended.demos.valid), np.asarray(appended.samples.valid)

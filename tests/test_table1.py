@@ -58,11 +58,10 @@ def test_parallel_jobs_match_the_sequential_run_and_name_failed_jobs(tmp_path, m
         assert t2["summary"]["reacher_mass"][m]["per_seed"] == pytest.approx([100 * sum(two) / len(two)])
     # the RL policy in its own labeled MDPs, by the same protocol (issue bar of the RL policy)
     d = json.load(open(os.path.join(seq, "runs", "reacher_mass", "seed0", "rl", table1.TRIALS_FILE)))
-    lab = d["labeled"]["1"]
-    assert len(lab) == len(_evals(os.path.join(seq, "runs"), "reacher_mass", "rl")["labeled"])
+    lab, mean_lab = d["labeled"]["1"], _evals(os.path.join(seq, "runs"), "reacher_mass", "rl")["labeled"]
+    assert len(lab) == len(mean_lab)
     assert t1["rl_labeled"]["reacher_mass"]["per_seed"] == pytest.approx([100 * sum(lab) / len(lab)])
-    assert s["rl_labeled"]["reacher_mass"]["per_seed"] == pytest.approx(
-        [100 * sum(_evals(os.path.join(seq, "runs"), "reacher_mass", "rl")["labeled"]) / len(lab)])
+    assert s["rl_labeled"]["reacher_mass"]["per_seed"] == pytest.approx([100 * sum(mean_lab) / len(mean_lab)])
     assert "in its own labeled MDPs" in open(os.path.join(seq, "trials", "table1_trials2.md")).read()
     assert "any of its 2 noisy rollouts" in open(os.path.join(seq, "trials", "table1_trials2.md")).read()
     assert os.path.getsize(os.path.join(seq, "trials", "figure3_trials2_reacher_mass.png")) > 0

@@ -295,17 +295,14 @@ class S3G:
         c = self.ioc_config
         M, N = self.algo.M, self.algo.config.num_samples
         new = state.num_proposals - M + jnp.arange(M, dtype=jnp.int32)
+        mixture_log_q = lambda arc, n: ioc.update_log_q(arc, state.proposals, state.proposal_counts, new, n)
+        # the policy samples: their log q under the mixture, else 0 (one weight for all)
+        samples = mixture_log_q(state.samples, M * N) if c.importance_weights == "mixture" else state.samples
         if c.importance_weights in ("mixture", "original_demos"):  # the demos' log q under the mixture
-            demos = ioc.update_log_q(state.demos, state.proposals, state.proposal_counts, new,
-                                     state.demos.valid.shape[0])
-        if c.importance_weights == "mixture":
-            samples = ioc.update_log_q(state.samples, state.proposals, state.proposal_counts, new, M * N)
-        elif c.importance_weights == "original_demos":  # log q = 0 for the policy samples
-            samples = state.samples
+            demos = mixture_log_q(state.demos, state.demos.valid.shape[0])
         elif c.importance_weights == "uniform":  # log q = 0 for every trajectory
-            samples, demos = state.samples, state.demos
-        else:  # "original": log q = 0 for the policy samples, the demos out of log Z
-            samples = state.samples
+            demos = state.demos
+        else:  # "original": the demos out of log Z
             demos = state.demos._replace(log_q=jnp.full_like(state.demos.log_q, EXCLUDED_LOG_Q))
         params, opt_state, m = ioc.ioc_update(
             state.cost_params, state.cost_opt_state, self.optimizer, self.fns, demos, samples, key,
