@@ -65,6 +65,9 @@ class ExperimentConfig:
             part.validate()
         self.ioc.validate()
         self.regression_fit.validate()
+        if self.s3g.keep_best:
+            raise ValueError("config field 's3g.keep_best': S3G's reward changes every iteration, so the costs of "
+                             "different iterations' samples cannot be compared; set it to False")
         if self.num_demos < 1:
             raise ValueError(f"config field 'num_demos': must be >= 1 (got {self.num_demos!r})")
         if self.eval_rollouts < 1:

@@ -189,6 +189,43 @@ def test_traj_opt_mode_obstacle():
     assert not np.allclose(np.asarray(state.traj.k), np.asarray(first.traj.k))
 
 
+def test_keep_best_returns_the_lowest_cost_controller():
+    """``keep_best``: the same training, and per condition the evaluated controller is the one
+    whose own samples had the lowest mean cost over the iterations."""
+    task = envs.make("obstacle")
+    plain = mdgps.MDGPS(task, task.labeled(), OBSTACLE_CFG)
+    algo = mdgps.MDGPS(task, task.labeled(), dataclasses.replace(OBSTACLE_CFG, keep_best=True))
+    state, ref = algo.init(jax.random.PRNGKey(0)), plain.init(jax.random.PRNGKey(0))
+    drew, costs = [], []
+    for i in range(3):
+        if i == 2:  # the last controller set back to the initial one: its samples cost more again
+            worse = jax.tree.map(jnp.asarray, drew[0])
+            state, ref = state._replace(traj=worse), ref._replace(traj=worse)
+        drew.append(jax.device_get(state.traj))
+        state, m = algo.iteration(state)
+        # [M]: the mean summed cost of the samples this controller drew (the true cost here)
+        costs.append(np.asarray(m["cost_per_condition"]))
+        np.testing.assert_allclose(costs[-1].mean(), m["true_cost"], rtol=1e-5)
+        ref, _ = plain.iteration(ref)
+    assert_trees_close(state.traj, ref.traj, what="traj ")  # keep_best changes nothing but the choice
+    best = np.argmin(np.stack(costs), axis=0)  # [M]
+    assert np.all(best == 1), costs
+    got = jax.device_get(algo.final_policy(state))
+    for m, i in enumerate(best):
+        for name, leaf, want in zip(got._fields, got, drew[i]):
+            np.testing.assert_array_equal(np.asarray(leaf)[m], np.asarray(want)[m], err_msg=f"{name} of condition {m}")
+    np.testing.assert_allclose(np.asarray(state.best.cost), np.stack(costs).min(0), rtol=1e-5)
+    assert plain.final_policy(ref) is ref.traj and ref.best is None
+
+
+def test_keep_best_is_refused_where_costs_are_not_comparable():
+    with pytest.raises(ValueError, match="'keep_best'"):
+        dataclasses.replace(RL_CFG, keep_best=True).validate()  # a network policy
+    cfg = experiments.get("cheetah_jump")
+    with pytest.raises(ValueError, match="'s3g.keep_best'"):
+        dataclasses.replace(cfg, s3g=dataclasses.replace(cfg.s3g, keep_best=True)).validate()
+
+
 @pytest.mark.parametrize("field, value", [("kl_step", -1.0), ("num_samples", 0), ("mode", "gps"),
                                           ("min_step_mult", 5.0), ("init", "zero")])
 def test_validate_names_the_field(task, field, value):

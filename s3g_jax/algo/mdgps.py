@@ -107,6 +107,10 @@ class MDGPSConfig:
     smooth_noise: bool = True
     noise_sigma: float = 2.0
     backend: str = "mjx"
+    # trajectory-only mode: the policy to evaluate is, per condition, the controller whose own
+    # samples had the lowest mean cost over the run, not the last C-step's output (which no
+    # sample has tried); for a fixed cost only (the RL policy, the oracle; docs/fidelity.md)
+    keep_best: bool = False
 
     def validate(self) -> "MDGPSConfig":
         def need(ok, field, msg):
@@ -130,6 +134,8 @@ class MDGPSConfig:
         need(self.linearization in ("jacobian", "regression"), "linearization",
              "must be 'jacobian' or 'regression'")
         need(self.backend in rollout.BACKENDS, "backend", f"must be one of {rollout.BACKENDS}")
+        need(not self.keep_best or self.mode == "traj_opt", "keep_best",
+             "needs mode='traj_opt' (a network policy is distilled from every controller, not chosen among them)")
         return self
 
 
@@ -141,6 +147,13 @@ class PrevModel(NamedTuple):
     traj: LinearGaussianPolicy  # the controller that generated the previous samples (traj_opt)
     new_traj: LinearGaussianPolicy  # the previous C-step's output
     lin: LinearGaussianPolicy  # the previous network linearisation (MDGPS)
+
+
+class BestControllers(NamedTuple):
+    """``MDGPSConfig.keep_best``: per condition, the controller with the lowest mean sample cost."""
+
+    traj: LinearGaussianPolicy  # [M, T, ...]
+    cost: Array  # [M]: the mean summed cost of its samples (inf before the first iteration)
 
 
 class MDGPSState(NamedTuple):
@@ -156,6 +169,7 @@ class MDGPSState(NamedTuple):
     opt_state: Any
     policy_var: Array  # [dU]
     prev: PrevModel
+    best: Optional[BestControllers] = None  # keep_best only (None keeps older checkpoints' structure)
 
 
 def true_cost(task: Task) -> CostFn:
@@ -271,7 +285,8 @@ class MDGPS:
         state = MDGPSState(
             itr=jnp.zeros((), jnp.int32), key=key, traj=traj, eta=jnp.ones((M,)), step_mult=jnp.ones((M,)),
             dyn_prior=prior, policy=policy, opt_state=opt_state,
-            policy_var=jnp.full((dU,), 0.1, jnp.float32), prev=prev)
+            policy_var=jnp.full((dU,), 0.1, jnp.float32), prev=prev,
+            best=BestControllers(traj, jnp.full((M,), jnp.inf)) if c.keep_best else None)
         return commit(state)
 
     def example_obs(self):
@@ -288,8 +303,11 @@ class MDGPS:
         return rollout.SwitchPolicy(state.traj, self.network_policy(state), use_net)
 
     def final_policy(self, state: MDGPSState):
-        """The policy to evaluate: the network (MDGPS) or the LG controllers (traj_opt)."""
-        return self.network_policy(state) if self.uses_net else state.traj
+        """The policy to evaluate: the network (MDGPS) or the LG controllers (traj_opt; with
+        ``keep_best``, those with the lowest mean cost of their own samples)."""
+        if self.uses_net:
+            return self.network_policy(state)
+        return state.traj if state.best is None else state.best.traj
 
     # ------------------------------------------------------------------ one iteration
     def sample(self, state: MDGPSState) -> Tuple[MDGPSState, Trajectories]:
@@ -480,14 +498,22 @@ class MDGPS:
             policy, opt_state, policy_var, s_loss = self.s_step(policy, opt_state, new_traj, traj, k_s)
 
         new_prev = PrevModel(dynamics, quad, state.traj, new_traj, lin)
+        cost_per_condition = jnp.mean(jnp.sum(sample_costs, axis=-1), axis=1)  # [M]
+        best = state.best
+        if best is not None:  # the controller that drew this iteration's samples is state.traj
+            better = cost_per_condition < best.cost
+            best = BestControllers(
+                jax.tree.map(lambda new, old: jnp.where(better.reshape((M,) + (1,) * (old.ndim - 1)), new, old),
+                             state.traj, best.traj),
+                jnp.where(better, cost_per_condition, best.cost))
         new_state = MDGPSState(
             itr=state.itr + 1, key=key, traj=new_traj, eta=eta, step_mult=step_mult, dyn_prior=dyn_prior,
-            policy=policy, opt_state=opt_state, policy_var=policy_var, prev=new_prev)
+            policy=policy, opt_state=opt_state, policy_var=policy_var, prev=new_prev, best=best)
         finite = jnp.all(jnp.array([jnp.all(jnp.isfinite(a)) for a in jax.tree.leaves(
             (new_traj, policy, policy_var))]))
         metrics = {
             "cost": jnp.mean(jnp.sum(sample_costs, axis=-1)),
-            "cost_per_condition": jnp.mean(jnp.sum(sample_costs, axis=-1), axis=1),
+            "cost_per_condition": cost_per_condition,
             "kl": kl, "kl_bound": kl_bound, "eta": eta, "step_mult": step_mult,
             "cstep_converged": info["converged"], "cstep_pd": info["pd_ok"],
             "s_step_loss": s_loss, "finite": finite,

@@ -121,7 +121,7 @@ def _init_from_rl(task, cfg: mdgps.MDGPSConfig, rl_result: "RunResult"):
 
     def init(state: mdgps.MDGPSState) -> mdgps.MDGPSState:
         if cfg.mode == "traj_opt":
-            traj = jax.tree.map(lambda a, b: jnp.broadcast_to(b[:1], a.shape), state.traj, rl_state.traj)
+            traj = jax.tree.map(lambda a, b: jnp.broadcast_to(b[:1], a.shape), state.traj, rl_result.policy)
             return state._replace(traj=traj)
         return state._replace(policy=rl_state.policy, policy_var=rl_state.policy_var)
 

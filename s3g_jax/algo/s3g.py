@@ -211,7 +211,7 @@ def make_demos(task: Task, algo_rl: mdgps.MDGPS, state_rl: mdgps.MDGPSState, key
     if algo_rl.uses_net:
         proposals = algo_rl.linearize(state_rl.policy, state_rl.policy_var, traj)
     else:
-        proposals = state_rl.traj
+        proposals = policy  # the controllers that drew the demos
     context = jnp.zeros((algo_rl.M, 0)) if context_fn is None else context_fn(traj, state_rl.policy)
     ok = jax.vmap(jax.vmap(task.success))(traj.x)  # [Ml, Nd]
     obs = trajectory_reward_obs(task, traj.x, context)
@@ -242,6 +242,9 @@ class S3G:
                  params=None, context_fn=None, policy_init=None, cost_module=None, cost_params_init=None):
         self.task = task
         self.ioc_config = None if ioc_config is None else ioc_config.validate()
+        if config.keep_best and self.ioc_config is not None:
+            raise ValueError("config field 'keep_best': S3G's reward changes every iteration, so the costs of "
+                             "different iterations' samples cannot be compared; set keep_best=False")
         self.demos = demos
         params = task.unlabeled() if params is None else params
         self.traj_obs_example = jax.tree.map(lambda a: jnp.zeros_like(a[0]), demos.obs)  # ONE trajectory
