@@ -42,11 +42,14 @@ VARIANTS = {"s3g_uniform": ("s3g", _with_ioc(importance_weights="uniform")),
             "s3g_original": ("s3g", _with_ioc(importance_weights="original")),
             "s3g_original_demos": ("s3g", _with_ioc(importance_weights="original_demos")),
             # the vision task only: conv features fine-tuned end to end (paper 5.2's second variant)
-            "s3g_finetune": ("s3g", _with_ioc(train_conv=True))}
+            "s3g_finetune": ("s3g", _with_ioc(train_conv=True)),
+            # the reward updated in the first 20 S3G iterations only (the original's ioc_maxent_iter)
+            "s3g_reward20": ("s3g", _with_ioc(update_iterations=20))}
 NAMES = {"rl": "RL policy", "regression": "reward regression", "s3g": "S3G", "oracle": "oracle",
          "s3g_uniform": "S3G, uniform weights",
          "s3g_original": "S3G, the original's weights",
-         "s3g_original_demos": "S3G, the original's weights, demos in Z", "s3g_finetune": "S3G, conv fine-tuned"}
+         "s3g_original_demos": "S3G, the original's weights, demos in Z", "s3g_finetune": "S3G, conv fine-tuned",
+         "s3g_reward20": "S3G, reward kept after 20 iterations"}
 
 
 def _columns(present):

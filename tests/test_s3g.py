@@ -303,3 +303,21 @@ def test_constant_importance_weights(run, steps, demos, poisoned, weights):
     assert np.all([np.all(np.isfinite(a)) for a in jax.tree.leaves(rewarded.cost_params)])
     with pytest.raises(ValueError, match="importance_weights"):
         dataclasses.replace(IOC_CFG, importance_weights="bogus").validate()
+
+
+def test_reward_kept_after_update_iterations(run, demos, poisoned):
+    """``update_iterations=1``: the first iteration's reward update as with the default, then the
+    reward is kept (the original's ``ioc_maxent_iter``) while the policy keeps training."""
+    algo_all, states, _, _ = run
+    algo = s3g.S3G(poisoned, S3G_CFG, dataclasses.replace(IOC_CFG, update_iterations=1), demos)
+    first, m1 = algo.iteration(states[0])
+    second, m2 = algo.iteration(first)
+    assert_trees_close(first.cost_params, states[1].cost_params, rtol=1e-4, what="first update ")
+    for got, want in zip(jax.tree.leaves(second.cost_params), jax.tree.leaves(first.cost_params)):
+        np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
+    assert max(rel_diff(a, b) for a, b in zip(jax.tree.leaves(states[2].cost_params),
+                                              jax.tree.leaves(states[1].cost_params))) > 0  # the default: again
+    assert float(m1["ioc_loss"]) != 0 and float(m2["ioc_loss"]) == 0 and float(m2["ioc_ess"]) == 0
+    assert not np.allclose(np.asarray(second.policy.traj.k), np.asarray(first.policy.traj.k))
+    with pytest.raises(ValueError, match="'update_iterations'"):
+        dataclasses.replace(IOC_CFG, update_iterations=-2).validate()

@@ -79,11 +79,17 @@ class IOCConfig:
     # False: the features stay frozen in both (what the original ran). Reward regression keeps
     # frozen features either way.
     train_conv: bool = False
+    # The reward is updated in the first `update_iterations` S3G iterations only and then kept
+    # (the original's `ioc_maxent_iter`); -1: in every iteration (the original's default)
+    update_iterations: int = -1
 
     def validate(self) -> "IOCConfig":
         for f in ("iterations", "demo_batch_size", "sample_batch_size"):
             if getattr(self, f) < 1:
                 raise ValueError(f"config field {f!r}: must be >= 1 (got {getattr(self, f)!r})")
+        if self.update_iterations < -1:
+            raise ValueError(f"config field 'update_iterations': must be >= 0, or -1 for every iteration "
+                             f"(got {self.update_iterations!r})")
         if self.learning_rate <= 0:
             raise ValueError(f"config field 'learning_rate': must be > 0 (got {self.learning_rate!r})")
         if self.mono_weight < 0 or self.wu < 0:
@@ -337,8 +343,15 @@ class S3G:
         pstate = pstate._replace(key=key)
         # 7. reward update (Eq. 3); reward regression keeps its cost frozen
         ioc_metrics = {}
-        if self.ioc_config is not None:
+        if self.ioc_config is not None and self.ioc_config.update_iterations == -1:
             state, ioc_metrics = self.reward_update(state, k_ioc)
+        elif self.ioc_config is not None:  # after update_iterations the reward is kept (metrics 0)
+            def keep(s, k):
+                shapes = jax.eval_shape(self.reward_update, s, k)[1]
+                return s, jax.tree.map(lambda a: jnp.zeros(a.shape, a.dtype), shapes)
+
+            state, ioc_metrics = jax.lax.cond(state.policy.itr < self.ioc_config.update_iterations,
+                                              self.reward_update, keep, state, k_ioc)
         # 8. policy update with the learned reward (Eq. 4)
         pstate, metrics = algo.update(pstate, traj, state.cost_params, prev_cost_params)
         metrics.update({"ioc_" + k: v for k, v in ioc_metrics.items()})
