@@ -13,7 +13,7 @@ import dataclasses
 from typing import Optional
 
 from s3g_jax.algo.mdgps import MDGPSConfig
-from s3g_jax.algo.s3g import IOCConfig
+from s3g_jax.algo.s3g import IOCConfig, keep_best_refused
 
 
 @dataclasses.dataclass(frozen=True)
@@ -66,8 +66,7 @@ class ExperimentConfig:
         self.ioc.validate()
         self.regression_fit.validate()
         if self.s3g.keep_best:
-            raise ValueError("config field 's3g.keep_best': S3G's reward changes every iteration, so the costs of "
-                             "different iterations' samples cannot be compared; set it to False")
+            raise keep_best_refused("s3g.keep_best")
         if self.num_demos < 1:
             raise ValueError(f"config field 'num_demos': must be >= 1 (got {self.num_demos!r})")
         if self.eval_rollouts < 1:

@@ -321,3 +321,9 @@ def test_reward_kept_after_update_iterations(run, demos, poisoned):
     assert not np.allclose(np.asarray(second.policy.traj.k), np.asarray(first.policy.traj.k))
     with pytest.raises(ValueError, match="'update_iterations'"):
         dataclasses.replace(IOC_CFG, update_iterations=-2).validate()
+
+
+def test_keep_best_refused_with_a_reward_update(demos, poisoned):
+    cfg = dataclasses.replace(S3G_CFG, mode="traj_opt", keep_best=True)
+    with pytest.raises(ValueError, match="'keep_best'"):
+        s3g.S3G(poisoned, cfg, IOC_CFG, demos)

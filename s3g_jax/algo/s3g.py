@@ -100,6 +100,12 @@ class IOCConfig:
         return self
 
 
+def keep_best_refused(field: str) -> ValueError:
+    """The error for ``MDGPSConfig.keep_best`` in S3G's policy config (named ``field``)."""
+    return ValueError(f"config field {field!r}: S3G's reward changes every iteration, so the costs of "
+                      "different iterations' samples cannot be compared; set it to False")
+
+
 class Demos(NamedTuple):
     """D_piRL: the RL policy's samples in the labeled MDPs, filtered by success.
 
@@ -249,8 +255,7 @@ class S3G:
         self.task = task
         self.ioc_config = None if ioc_config is None else ioc_config.validate()
         if config.keep_best and self.ioc_config is not None:
-            raise ValueError("config field 'keep_best': S3G's reward changes every iteration, so the costs of "
-                             "different iterations' samples cannot be compared; set keep_best=False")
+            raise keep_best_refused("keep_best")
         self.demos = demos
         params = task.unlabeled() if params is None else params
         self.traj_obs_example = jax.tree.map(lambda a: jnp.zeros_like(a[0]), demos.obs)  # ONE trajectory
