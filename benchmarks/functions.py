@@ -142,13 +142,15 @@ def np_policy_mean(policy: networks.PolicyParams, obs: np.ndarray) -> np.ndarray
     return h @ net["out"]["kernel"] + net["out"]["bias"]
 
 
-def build_inputs(case: Case, key, sample_backend: str, em_early_stop: bool = False,
+def build_inputs(case: Case, key, sample_backend: str, em_early_stop: Optional[bool] = None,
                  em_standardize: bool = False) -> Dict[str, Any]:
     """Trajectories, a full-buffer prior, the cost model, a distilled network: the steady-state inputs.
-    em_early_stop / em_standardize: switch those EM options on (``MDGPSConfig.dyn_em_*``)."""
+    em_early_stop: None keeps the task config's ``dyn_em_early_stop``, True / False set it;
+    em_standardize: switch that EM option on (``MDGPSConfig.dyn_em_standardize``)."""
     task = envs.make(case.task)
     cfg = dataclasses.replace(case.cfg, num_samples=case.N, backend=sample_backend,
-                              dyn_em_early_stop=case.cfg.dyn_em_early_stop or em_early_stop,
+                              dyn_em_early_stop=(case.cfg.dyn_em_early_stop if em_early_stop is None
+                                                 else em_early_stop),
                               dyn_em_standardize=case.cfg.dyn_em_standardize or em_standardize)
     algo = mdgps.MDGPS(task, case.params, cfg)
     state = algo.init(key)
@@ -456,8 +458,12 @@ def main(argv=None):
     common.add_common_args(ap, DEFAULT_OUT, DEFAULT_TASKS)
     ap.add_argument("--ioc-steps", type=int, default=1000, help="Adam steps of the timed ioc_update")
     ap.add_argument("--no-numpy", action="store_true", help="skip the NumPy baselines")
-    ap.add_argument("--em-early-stop", action="store_true",
-                    help="GMM EM with the reference's stopping rule (MDGPSConfig.dyn_em_early_stop)")
+    em = ap.add_mutually_exclusive_group()
+    em.add_argument("--em-early-stop", dest="em_early_stop", action="store_const", const=True, default=None,
+                    help="GMM EM with the reference's stopping rule on every task (MDGPSConfig.dyn_em_early_stop; "
+                         "default: each task config's choice)")
+    em.add_argument("--em-fixed", dest="em_early_stop", action="store_const", const=False,
+                    help="GMM EM with exactly dyn_em_iters iterations on every task")
     ap.add_argument("--em-standardize", action="store_true",
                     help="GMM EM on standardised points (MDGPSConfig.dyn_em_standardize)")
     ap.add_argument("--sample-backend", default="native", choices=rollout.BACKENDS,

@@ -16,7 +16,9 @@ from experiments.base import ExperimentConfig, RegressionConfig
 RL = MDGPSConfig(
     mode="traj_opt", iterations=20, num_samples=30, kl_step=1.0, min_step_mult=0.3, max_step_mult=10.0,
     entropy_weight=1.0, init="lqr", init_gains=0.0, init_var=1e-2,
-    dyn_max_clusters=20, dyn_min_samples_per_cluster=40, dyn_max_samples=30, dyn_em_iters=20, keep_best=True)
+    dyn_max_clusters=20, dyn_min_samples_per_cluster=40, dyn_max_samples=30, dyn_em_iters=20,
+    dyn_em_early_stop=False,  # exactly 20 EM iterations, not ref 4.7's stop (docs/fidelity.md)
+    keep_best=True)
 
 # ref 2.4, cheetah_hop_ioc at the paper-era commit: 70 x 20 = 1400 (Table 2)
 S3G = MDGPSConfig(**{**RL.__dict__, "iterations": 70, "num_samples": 20, "dyn_max_samples": 20,

@@ -13,13 +13,15 @@ RL = MDGPSConfig(
     mode="traj_opt", iterations=25, num_samples=10, kl_step=2.0, min_step_mult=0.01, max_step_mult=4.0,
     entropy_weight=1.0, init="pd", init_var=1.0, init_pos_gains=1.0, init_vel_gains_mult=0.0,
     dyn_max_clusters=5, dyn_min_samples_per_cluster=20, dyn_max_samples=20, dyn_regularization=1e-6,
+    dyn_em_early_stop=True,  # ref 4.7: EM stops at the first log-likelihood decrease (docs/fidelity.md)
     smooth_noise=False)  # ref 2.1: smooth_noise False
 
 # ref 2.1, mjc_pointmass_wall_ioc_example; 30 iterations x 10 = 300 (Table 2, paper-era commit).
 S3G = MDGPSConfig(
     mode="traj_opt", iterations=30, num_samples=10, kl_step=1.0, min_step_mult=0.01, max_step_mult=4.0,
     entropy_weight=1.0, init="pd", init_var=5.0, init_pos_gains=1.0, init_vel_gains_mult=0.0,
-    dyn_max_clusters=2, dyn_min_samples_per_cluster=20, dyn_max_samples=20, smooth_noise=False)
+    dyn_max_clusters=2, dyn_min_samples_per_cluster=20, dyn_max_samples=20, smooth_noise=False,
+    dyn_em_early_stop=True)
 
 CONFIG = ExperimentConfig(
     task="obstacle",

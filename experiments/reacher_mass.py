@@ -11,6 +11,7 @@ RL = MDGPSConfig(
     entropy_weight=0.001, min_eta=1e-4, max_eta=1.0,  # ref 2.2: traj_opt max_eta 1.0
     init="lqr", init_gains=100.0, init_var=1.0,
     dyn_max_clusters=30, dyn_min_samples_per_cluster=40, dyn_max_samples=10,
+    dyn_em_early_stop=True,  # ref 4.7: EM stops at the first log-likelihood decrease (docs/fidelity.md)
     hidden=(40, 40), policy_iterations=1000, sample_on_policy=True)
 
 # ref 2.2, reacher_mdgps_weight_ioc: 6 unlabeled x 10 x 15 = 900 (Table 2)

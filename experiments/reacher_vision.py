@@ -11,6 +11,7 @@ RL = MDGPSConfig(
     mode="mdgps", iterations=10, num_samples=5, kl_step=1.0, min_step_mult=0.1, max_step_mult=3.0,
     entropy_weight=0.001, init="lqr", init_gains=100.0, init_var=1.0,
     dyn_max_clusters=20, dyn_min_samples_per_cluster=40, dyn_max_samples=10,
+    dyn_em_early_stop=True,  # ref 4.7: EM stops at the first log-likelihood decrease (docs/fidelity.md)
     policy_iterations=1000, policy_fc_iterations=5000, sample_on_policy=True)
 
 # ref 2.3, reacher_ioc_feat_mdgps: 13 unlabeled x 5 x 20 = 1300 (Table 2)
