@@ -12,16 +12,40 @@ jax.config.update("jax_compilation_cache_dir", os.path.abspath(_CACHE))
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 
 # A test that hangs (for example inside a batched LAPACK call) fails with a traceback
-# instead of eating the CI budget: each test gets at most this many seconds.
+# instead of eating the CI budget: each test gets at most this many seconds, a slow-marked one
+# (a long training run or a compile-heavy equivalence, up to 9 minutes alone on 2 cores with a
+# cold cache, twice that on a loaded machine) three times as many.
 _WATCHDOG_S = float(os.environ.get("S3G_TEST_WATCHDOG_S", "900"))
 
 
+# Under pytest-xdist a worker's stderr is lost when the watchdog ends it (the run only says
+# "node down"), so each worker keeps the test it is in, and on a timeout every thread's
+# traceback, in .pytest_cache/watchdog/<worker>.log: the file is empty between tests, so one
+# that is not names the test a worker died in (.ci/run prints such files on a failure).
+_WORKER = os.environ.get("PYTEST_XDIST_WORKER")
+if _WORKER:
+    _dir = os.path.join(os.path.dirname(__file__), "..", ".pytest_cache", "watchdog")
+    os.makedirs(_dir, exist_ok=True)
+    _WATCHDOG_FILE = open(os.path.join(_dir, f"{_WORKER}.log"), "w")
+else:
+    _WATCHDOG_FILE = sys.stderr
+
+
 def pytest_runtest_setup(item):
-    faulthandler.dump_traceback_later(_WATCHDOG_S, exit=True, file=sys.stderr)
+    limit = _WATCHDOG_S * (3 if item.get_closest_marker("slow") else 1)
+    if _WATCHDOG_FILE is not sys.stderr:
+        _WATCHDOG_FILE.seek(0)
+        _WATCHDOG_FILE.truncate()
+        _WATCHDOG_FILE.write(f"in {item.nodeid} (watchdog {limit:.0f} s)\n")
+        _WATCHDOG_FILE.flush()
+    faulthandler.dump_traceback_later(limit, exit=True, file=_WATCHDOG_FILE)
 
 
 def pytest_runtest_teardown(item, nextitem):
     faulthandler.cancel_dump_traceback_later()
+    if _WATCHDOG_FILE is not sys.stderr:
+        _WATCHDOG_FILE.seek(0)
+        _WATCHDOG_FILE.truncate()
 
 
 # Worker placement (``--dist loadgroup``): every test file is one group, as ``--dist loadfile``

@@ -189,6 +189,7 @@ def test_traj_opt_mode_obstacle():
     assert not np.allclose(np.asarray(state.traj.k), np.asarray(first.traj.k))
 
 
+@pytest.mark.slow  # two obstacle programs of their own (about 2.5 minutes to compile on 2 cores)
 def test_keep_best_returns_the_lowest_cost_controller():
     """``keep_best``: the same training, and per condition the evaluated controller is the one
     whose own samples had the lowest mean cost over the iterations."""

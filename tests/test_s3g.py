@@ -305,6 +305,7 @@ def test_constant_importance_weights(run, steps, demos, poisoned, weights):
         dataclasses.replace(IOC_CFG, importance_weights="bogus").validate()
 
 
+@pytest.mark.slow  # a program of its own (about 2 minutes to compile on 2 cores)
 def test_reward_kept_after_update_iterations(run, demos, poisoned):
     """``update_iterations=1``: the first iteration's reward update as with the default, then the
     reward is kept (the original's ``ioc_maxent_iter``) while the policy keeps training."""
