@@ -2,6 +2,7 @@
 
 import faulthandler
 import os
+import shutil
 import sys
 
 import jax
@@ -23,11 +24,12 @@ _WATCHDOG_S = float(os.environ.get("S3G_TEST_WATCHDOG_S", "900"))
 # traceback, in .pytest_cache/watchdog/<worker>.log: the file is empty between tests, so one
 # that is not names the test a worker died in (.ci/run prints such files on a failure).
 _WORKER = os.environ.get("PYTEST_XDIST_WORKER")
+_WATCHDOG_DIR = os.path.join(os.path.dirname(__file__), "..", ".pytest_cache", "watchdog")
 if _WORKER:
-    _dir = os.path.join(os.path.dirname(__file__), "..", ".pytest_cache", "watchdog")
-    os.makedirs(_dir, exist_ok=True)
-    _WATCHDOG_FILE = open(os.path.join(_dir, f"{_WORKER}.log"), "w")
-else:
+    os.makedirs(_WATCHDOG_DIR, exist_ok=True)
+    _WATCHDOG_FILE = open(os.path.join(_WATCHDOG_DIR, f"{_WORKER}.log"), "w")
+else:  # the controller (or a run without workers): no file of an earlier run stays
+    shutil.rmtree(_WATCHDOG_DIR, ignore_errors=True)
     _WATCHDOG_FILE = sys.stderr
 
 
