@@ -33,21 +33,24 @@ else:  # the controller (or a run without workers): no file of an earlier run st
     _WATCHDOG_FILE = sys.stderr
 
 
-def pytest_runtest_setup(item):
-    limit = _WATCHDOG_S * (3 if item.get_closest_marker("slow") else 1)
-    if _WATCHDOG_FILE is not sys.stderr:
+def _set_watchdog_file(text):
+    """A worker's watchdog file holds ``text`` alone (nothing to do without workers)."""
+    if _WORKER:
         _WATCHDOG_FILE.seek(0)
         _WATCHDOG_FILE.truncate()
-        _WATCHDOG_FILE.write(f"in {item.nodeid} (watchdog {limit:.0f} s)\n")
+        _WATCHDOG_FILE.write(text)
         _WATCHDOG_FILE.flush()
+
+
+def pytest_runtest_setup(item):
+    limit = _WATCHDOG_S * (3 if item.get_closest_marker("slow") else 1)
+    _set_watchdog_file(f"in {item.nodeid} (watchdog {limit:.0f} s)\n")
     faulthandler.dump_traceback_later(limit, exit=True, file=_WATCHDOG_FILE)
 
 
 def pytest_runtest_teardown(item, nextitem):
     faulthandler.cancel_dump_traceback_later()
-    if _WATCHDOG_FILE is not sys.stderr:
-        _WATCHDOG_FILE.seek(0)
-        _WATCHDOG_FILE.truncate()
+    _set_watchdog_file("")
 
 
 # Worker placement (``--dist loadgroup``): every test file is one group, as ``--dist loadfile``
