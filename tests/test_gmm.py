@@ -266,3 +266,32 @@ def test_em_on_dimensions_of_very_different_scales_follows_float64():
     np.testing.assert_allclose(np.einsum("kii->ki", np.asarray(g.sigma)) / sd ** 2, np.ones_like(sd), rtol=3e-2)
     np.testing.assert_allclose(float(_loglik(g, x)), float(npref.gmm_update(pts, ref, 1, early_stop=False)[1][0]),
                                rtol=3e-3)
+
+
+def test_log_joint_matches_scipy_far_tight_clusters():
+    """log N(x | mu_k, Sigma_k) + log mass_k against SciPy in float64, on random mixtures whose
+    clusters lie far from the mixture's mean relative to their own spread (offsets of 10, spreads
+    down to 1e-3) and far from the origin (1000): the one-product form L^-1 (x - c) - L^-1 (mu - c),
+    c the mixture's mean, keeps float32 accuracy (with c = 0 the two terms reach 1e6 and it fails)."""
+    from scipy.stats import multivariate_normal
+    rng = np.random.default_rng(11)
+    d, k, p = 9, 4, 200
+    for trial in range(3):
+        mu = rng.normal(size=(k, d)) * 10.0 + 1000.0
+        spreads = np.array([1.0, 0.1, 0.01, 1e-3])
+        a = rng.normal(size=(k, d, d)) / np.sqrt(d)
+        sigma = np.einsum("kij,klj->kil", a, a) * spreads[:, None, None] ** 2 + 1e-6 * np.eye(d)
+        logmass = np.log(rng.dirichlet(np.ones(k)))
+        labels = rng.integers(0, k, size=p)
+        chol = np.linalg.cholesky(sigma)
+        pts = mu[labels] + np.einsum("nij,nj->ni", chol[labels], rng.normal(size=(p, d)))
+        # the reference sees the float32 inputs themselves (at 1000 their rounding is 6e-5)
+        mu, sigma, logmass, pts = (np.asarray(np.float32(a), np.float64) for a in (mu, sigma, logmass, pts))
+        g = gmm.GMM(jnp.asarray(mu, jnp.float32), jnp.asarray(sigma, jnp.float32),
+                    jnp.asarray(logmass, jnp.float32))
+        got = np.asarray(jax.jit(gmm.log_joint)(g, jnp.asarray(pts, jnp.float32)), np.float64)
+        ref = np.stack([multivariate_normal(mu[c], sigma[c]).logpdf(pts) + logmass[c] for c in range(k)], 1)
+        own = ref[np.arange(p), labels]  # each point under its own cluster: log-density up to about 60
+        np.testing.assert_allclose(got[np.arange(p), labels], own, atol=2e-2, rtol=1e-4)
+        # under the other clusters: -1e3 to -1e12; relative accuracy
+        np.testing.assert_allclose(got, ref, rtol=2e-4, atol=2e-2)

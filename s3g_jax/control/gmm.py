@@ -102,11 +102,18 @@ def log_joint(gmm: GMM, points: Array) -> Array:
     logdet = 2.0 * jnp.sum(jnp.log(jnp.diagonal(chol, axis1=-2, axis2=-1)), axis=-1)  # [K]
     eye = jnp.broadcast_to(jnp.eye(d, dtype=points.dtype), chol.shape)
     chol_inv = linalg.solve_lower(chol, eye)  # [K, D, D], L_k^-1
-    diff = points[None, :, :] - gmm.mu[:, None, :]  # [K, P, D]
-    z = jnp.einsum("kpd,ked->kpe", diff, chol_inv)  # L_k^-1 (x_p - mu_k)
-    maha = jnp.sum(z * z, axis=-1)  # [K, P]
-    logobs = -0.5 * (d * jnp.log(2.0 * jnp.pi) + logdet[:, None] + maha) + gmm.logmass[:, None]
-    return logobs.T
+    # z_pk = L_k^-1 (x_p - mu_k) = L_k^-1 (x_p - c) - L_k^-1 (mu_k - c), every cluster in ONE product
+    # [P, D] x [D, K D] (about twice as fast on a CPU as K products of the [K, P, D] differences).
+    # c, the mixture's mean, keeps both terms the size of the data's spread (no cancellation of
+    # large offsets) and does not depend on the query points.
+    mass = jax.nn.softmax(gmm.logmass)
+    center = mass @ gmm.mu  # [D]
+    proj = jnp.transpose(chol_inv, (2, 0, 1)).reshape(d, k * d)  # [D, K D]: column (k, e) = row e of L_k^-1
+    z_points = ((points - center) @ proj).reshape(points.shape[0], k, d)  # [P, K, D]
+    z_means = jnp.einsum("kd,ked->ke", gmm.mu - center, chol_inv)  # [K, D]
+    z = z_points - z_means[None, :, :]
+    maha = jnp.sum(z * z, axis=-1)  # [P, K]
+    return -0.5 * (d * jnp.log(2.0 * jnp.pi) + logdet[None, :] + maha) + gmm.logmass[None, :]
 
 
 def loglik(gmm: GMM, points: Array, weights: Optional[Array] = None) -> Array:
