@@ -23,6 +23,9 @@ stored covariance carries, besides the absolute ridge, a jitter of 10 eps(dtype)
 factorisations of the E-step stay defined for degenerate (low-rank) clusters. A Cholesky that still fails
 falls back to a diagonal factor, so no NaN can enter the log-likelihoods. Factorisations and triangular
 solves use the loop-based ``s3g_jax.linalg`` (batched LAPACK calls can deadlock on small CPU hosts).
+The E-step whitens every point for every cluster in one matrix product, L_k^-1 (x - c) - L_k^-1 (mu_k - c)
+with c the mixture's mean (so the two terms stay the size of the data's spread, not of its offset from
+the origin), rather than forming the K x P differences x - mu_k first.
 """
 
 from __future__ import annotations
