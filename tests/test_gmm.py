@@ -276,7 +276,7 @@ def test_log_joint_matches_scipy_far_tight_clusters():
     from scipy.stats import multivariate_normal
     rng = np.random.default_rng(11)
     d, k, p = 9, 4, 200
-    for trial in range(3):
+    for _ in range(3):
         mu = rng.normal(size=(k, d)) * 10.0 + 1000.0
         spreads = np.array([1.0, 0.1, 0.01, 1e-3])
         a = rng.normal(size=(k, d, d)) / np.sqrt(d)
@@ -286,7 +286,7 @@ def test_log_joint_matches_scipy_far_tight_clusters():
         chol = np.linalg.cholesky(sigma)
         pts = mu[labels] + np.einsum("nij,nj->ni", chol[labels], rng.normal(size=(p, d)))
         # the reference sees the float32 inputs themselves (at 1000 their rounding is 6e-5)
-        mu, sigma, logmass, pts = (np.asarray(np.float32(a), np.float64) for a in (mu, sigma, logmass, pts))
+        mu, sigma, logmass, pts = (np.asarray(np.float32(v), np.float64) for v in (mu, sigma, logmass, pts))
         g = gmm.GMM(jnp.asarray(mu, jnp.float32), jnp.asarray(sigma, jnp.float32),
                     jnp.asarray(logmass, jnp.float32))
         got = np.asarray(jax.jit(gmm.log_joint)(g, jnp.asarray(pts, jnp.float32)), np.float64)
