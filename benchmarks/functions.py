@@ -453,7 +453,8 @@ def markdown(doc: Dict[str, Any]) -> str:
     return "\n".join(out)
 
 
-def main(argv=None):
+def build_parser() -> argparse.ArgumentParser:
+    """The command line of this benchmark (also the defaults other scripts call ``run_case`` with)."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     common.add_common_args(ap, DEFAULT_OUT, DEFAULT_TASKS)
     ap.add_argument("--ioc-steps", type=int, default=1000, help="Adam steps of the timed ioc_update")
@@ -468,7 +469,11 @@ def main(argv=None):
                     help="GMM EM on standardised points (MDGPSConfig.dyn_em_standardize)")
     ap.add_argument("--sample-backend", default="native", choices=rollout.BACKENDS,
                     help="backend that samples the input trajectories (not timed)")
-    args = ap.parse_args(argv)
+    return ap
+
+
+def main(argv=None):
+    args = build_parser().parse_args(argv)
     info = common.machine_info()
     print(f"# functions on {common.describe(info)}; load average {info['loadavg_at_start']}", flush=True)
     t0 = time.perf_counter()

@@ -211,6 +211,15 @@ def iteration_section(run: Run, p, smoke, backend, budget, cap_s, keep: Dict[str
         guarded(run, f"iteration s3g M={M}", budget, cap_s, 60.0, one)
 
 
+def functions_args(p) -> argparse.Namespace:
+    """The options ``benchmarks.functions.run_case`` reads, as its command line would give them: that
+    script's defaults (EM settings of each task config), no NumPy baselines, native sampling."""
+    from benchmarks import functions as fb
+
+    return fb.build_parser().parse_args(["--repeats", str(p["repeats"]), "--no-numpy", "--sample-backend", "native",
+                                         "--ioc-steps", str(p["ioc_steps"] or 1000)])
+
+
 def functions_section(run: Run, p, budget, cap_s):
     from benchmarks import functions as fb
     from s3g_jax import envs
@@ -220,7 +229,7 @@ def functions_section(run: Run, p, budget, cap_s):
     M = p["func_mdps"]
     cfg = conf.s3g if p["policy_iterations"] is None else dataclasses.replace(conf.s3g, policy_iterations=p["policy_iterations"])
     case = fb.Case("reacher_mass", "s3g", M, cfg.num_samples, cfg, common.mdp_params(task, M), ioc=False)
-    args = argparse.Namespace(repeats=p["repeats"], no_numpy=True, sample_backend="native", ioc_steps=p["ioc_steps"] or 1000)
+    args = functions_args(p)
 
     def one():
         res = fb.run_case(case, args, lambda s: print(s, flush=True))

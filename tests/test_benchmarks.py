@@ -18,3 +18,16 @@ def test_dense_variant_switches_only_the_jacobian():
 def test_unknown_variant_is_named():
     with pytest.raises(ValueError, match="NAME@dense"):
         et.make_task("cheetah_jump@bogus")
+
+
+def test_gpu_script_gives_functions_every_option_of_its_command_line():
+    # the GPU script calls benchmarks.functions.run_case directly; an option added to that script's
+    # command line must reach it too (a missing attribute once failed the GPU run's functions section)
+    from benchmarks import functions as fb
+    from benchmarks import gpu
+
+    args = gpu.functions_args(dict(gpu.SMOKE))
+    defaults = fb.build_parser().parse_args([])
+    assert set(vars(args)) == set(vars(defaults))
+    assert args.no_numpy and args.sample_backend == "native"
+    assert args.em_early_stop is None and args.em_standardize is False
