@@ -143,15 +143,17 @@ def np_policy_mean(policy: networks.PolicyParams, obs: np.ndarray) -> np.ndarray
 
 
 def build_inputs(case: Case, key, sample_backend: str, em_early_stop: Optional[bool] = None,
-                 em_standardize: bool = False) -> Dict[str, Any]:
+                 em_standardize: bool = False, em_conditions: Optional[str] = None) -> Dict[str, Any]:
     """Trajectories, a full-buffer prior, the cost model, a distilled network: the steady-state inputs.
     em_early_stop: None keeps the task config's ``dyn_em_early_stop``, True / False set it;
-    em_standardize: switch that EM option on (``MDGPSConfig.dyn_em_standardize``)."""
+    em_standardize: switch that EM option on (``MDGPSConfig.dyn_em_standardize``);
+    em_conditions: None keeps the config's ``dyn_em_conditions``, else sets it."""
     task = envs.make(case.task)
     cfg = dataclasses.replace(case.cfg, num_samples=case.N, backend=sample_backend,
                               dyn_em_early_stop=(case.cfg.dyn_em_early_stop if em_early_stop is None
                                                  else em_early_stop),
-                              dyn_em_standardize=case.cfg.dyn_em_standardize or em_standardize)
+                              dyn_em_standardize=case.cfg.dyn_em_standardize or em_standardize,
+                              dyn_em_conditions=em_conditions or case.cfg.dyn_em_conditions)
     algo = mdgps.MDGPS(task, case.params, cfg)
     state = algo.init(key)
     cap = cfg.dyn_max_samples
@@ -168,7 +170,7 @@ def build_inputs(case: Case, key, sample_backend: str, em_early_stop: Optional[b
                        jax.tree.map(lambda v: v[:, cap:], traj_all.obs), None)
     K = algo.num_clusters
     keys = jax.random.split(jax.random.fold_in(key, 2), case.M)
-    fresh = jax.jit(jax.vmap(lambda k, x, u: algo.update_prior(None, k, x, u)))
+    fresh = jax.jit(lambda k, x, u: algo.update_priors(None, k, x, u))
     prior0 = jax.block_until_ready(fresh(keys, prev.x, prev.u))
     return dict(task=task, cfg=cfg, algo=algo, state=state, init_traj=init_traj, prev=prev, new=new,
                 prior0=prior0, keys=keys, K=K, cap=cap, sample_s=t_sample)
@@ -177,7 +179,7 @@ def build_inputs(case: Case, key, sample_backend: str, em_early_stop: Optional[b
 # ---------------------------------------------------------------------- one case
 def run_case(case: Case, args, log) -> Dict[str, Any]:
     key = jax.random.PRNGKey(0)
-    inp = build_inputs(case, key, args.sample_backend, args.em_early_stop, args.em_standardize)
+    inp = build_inputs(case, key, args.sample_backend, args.em_early_stop, args.em_standardize, args.em_conditions)
     task, cfg, algo, new = inp["task"], inp["cfg"], inp["algo"], inp["new"]
     K, cap, M, N, T = inp["K"], inp["cap"], case.M, case.N, task.T
     rows: List[Dict[str, Any]] = []
@@ -201,7 +203,7 @@ def run_case(case: Case, args, log) -> Dict[str, Any]:
     prev_np_x, prev_np_u = f64(inp["prev"].x), f64(inp["prev"].u)
 
     # -- gmm: warm EM on a full buffer
-    gmm_fn = jax.jit(jax.vmap(algo.update_prior))
+    gmm_fn = jax.jit(algo.update_priors)
     jt = tj(gmm_fn, inp["prior0"], inp["keys"], new.x, new.u)
     prior1 = jt["out"]
     nt, np_priors, em_iters_np = None, None, None
@@ -321,7 +323,7 @@ def run_case(case: Case, args, log) -> Dict[str, Any]:
     np_sum = sum(by[p]["numpy"]["run_s"] for p in present) if np_on and all(by[p]["numpy"] for p in present) else None
 
     def fused(prior, keys, x, u, obs, pol, var, ref_init, quad_, bound_, eta_):
-        pr = jax.vmap(algo.update_prior)(prior, keys, x, u)
+        pr = algo.update_priors(prior, keys, x, u)
         dyn = jax.vmap(lambda xx, uu, p: dyn_lib.fit(xx, uu, p, cfg.dyn_regularization))(x, u, pr)
         ref = algo.linearize(pol, var, Trajectories(x, u, obs, None)) if algo.uses_net else ref_init
         return jax.vmap(lambda d, q, r, b, e: lqg.solve_with_info(d, q, r, b, e, cfg.entropy_weight, cfg.min_eta,
@@ -467,6 +469,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="GMM EM with exactly dyn_em_iters iterations on every task")
     ap.add_argument("--em-standardize", action="store_true",
                     help="GMM EM on standardised points (MDGPSConfig.dyn_em_standardize)")
+    ap.add_argument("--em-conditions", choices=mdgps.EM_CONDITIONS,
+                    help="how the conditions' EM fits run (MDGPSConfig.dyn_em_conditions; default: each task config's)")
     ap.add_argument("--sample-backend", default="native", choices=rollout.BACKENDS,
                     help="backend that samples the input trajectories (not timed)")
     return ap

@@ -112,7 +112,7 @@ def mdgps_stages(algo: mdgps.MDGPS, pstate: mdgps.MDGPSState, cost_params, prev_
 
     _, traj = rec("sample", stage(algo.sample, pstate, repeats=repeats))
     keys = jax.random.split(jax.random.PRNGKey(7), M)
-    prior = rec("gmm", stage(jax.vmap(algo.update_prior),
+    prior = rec("gmm", stage(algo.update_priors,
                              pstate.dyn_prior, keys, traj.x, traj.u, repeats=repeats))
     dynamics = rec("dynamics", stage(jax.vmap(lambda x, u, p: dyn_lib.fit(x, u, p, c.dyn_regularization)),
                                      traj.x, traj.u, prior, repeats=repeats))
@@ -137,8 +137,13 @@ def mdgps_stages(algo: mdgps.MDGPS, pstate: mdgps.MDGPSState, cost_params, prev_
 
 
 # ---------------------------------------------------------------------- builders
-def make_config(task_name: str, backend: str):
+def make_config(task_name: str, backend: str, em_conditions: Optional[str] = None):
+    """The task's experiment config on ``backend``; em_conditions, when given, sets every part's
+    ``dyn_em_conditions`` (how the conditions' EM fits run)."""
     conf = experiments.get(task_name)
+    if em_conditions is not None:
+        conf = dataclasses.replace(conf, **{m: dataclasses.replace(getattr(conf, m), dyn_em_conditions=em_conditions)
+                                            for m in ("rl", "s3g", "regression", "oracle")})
     return dataclasses.replace(conf, backend=backend)
 
 
@@ -178,7 +183,7 @@ def sizes_of(algo: mdgps.MDGPS) -> Dict[str, Any]:
 
 def run_task(task_name: str, args, log) -> List[Dict[str, Any]]:
     do_stages = "all" in args.stage_tasks or task_name in args.stage_tasks
-    conf = make_config(task_name, args.backend)
+    conf = make_config(task_name, args.backend, args.em_conditions)
     task = envs.make(task_name)
     rows = []
     key = jax.random.PRNGKey(0)
@@ -295,6 +300,8 @@ def main(argv=None):
     ap.add_argument("--warmup", type=int, default=1, help="untimed iterations before timing")
     ap.add_argument("--stage-tasks", nargs="*", default=["reacher_mass"],
                     help="tasks whose stages are timed too ('all', or none)")
+    ap.add_argument("--em-conditions", choices=mdgps.EM_CONDITIONS,
+                    help="MDGPSConfig.dyn_em_conditions for every part (default: each task config's)")
     args = ap.parse_args(argv)
     args.out = args.out or default_out(args.backend)
     info = common.machine_info()

@@ -18,7 +18,7 @@ import experiments
 import s3g_jax.envs as envs
 from s3g_jax.algo import mdgps
 from s3g_jax.policy import networks
-from s3g_jax.control import lqg
+from s3g_jax.control import dynamics, gmm, lqg
 
 # The real RL config of reacher_mass with a short S-step (same values in test_s3g, test_methods).
 RL_CFG = dataclasses.replace(experiments.get("reacher_mass").rl, policy_iterations=20)
@@ -228,7 +228,8 @@ def test_keep_best_is_refused_where_costs_are_not_comparable():
 
 
 @pytest.mark.parametrize("field, value", [("kl_step", -1.0), ("num_samples", 0), ("mode", "gps"),
-                                          ("min_step_mult", 5.0), ("init", "zero")])
+                                          ("min_step_mult", 5.0), ("init", "zero"),
+                                          ("dyn_em_conditions", "loop")])
 def test_validate_names_the_field(task, field, value):
     bad = dataclasses.replace(RL_CFG, **{field: value})
     with pytest.raises(ValueError, match=f"'{field}'"):
@@ -325,3 +326,48 @@ def test_vision_iteration_runs_and_shares_the_conv():
         else:
             np.testing.assert_array_equal(a, b)
     assert any(changed)
+
+
+def test_em_conditions_map_equals_vmap(rl):
+    """update_priors with the conditions one after the other (lax.map, each EM stopping on its own)
+    gives the batched EM's priors: a warm start from a trained run's priors (early stop, the
+    conditions stopping at different iterations) and a fresh one (prior None), under jit."""
+    algo, states, _ = rl
+    assert algo.config.dyn_em_early_stop
+    st = states[-1]
+    x, u = st.dyn_prior.buffer_x[:, -RL_CFG.num_samples:], st.dyn_prior.buffer_u[:, -RL_CFG.num_samples:]
+    x = x + 0.01 * jax.random.normal(jax.random.PRNGKey(3), x.shape)  # new samples near the buffered ones
+    keys = jax.random.split(jax.random.PRNGKey(4), algo.M)
+    by = {}
+    for mode in ("vmap", "map"):
+        a = mdgps.MDGPS(algo.task, algo.params, dataclasses.replace(algo.config, dyn_em_conditions=mode))
+        warm = jax.jit(a.update_priors)(st.dyn_prior, keys, x, u)
+        fresh = jax.jit(lambda k, xx, uu: a.update_priors(None, k, xx, uu))(keys, x, u)
+        by[mode] = (warm, fresh)
+    for got, want in zip(jax.tree.leaves(by["map"]), jax.tree.leaves(by["vmap"])):
+        np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-5, atol=1e-6)
+    # the warm EM of this state really stops at different iterations in different conditions,
+    # which is what map saves
+    pts = jax.vmap(lambda bx, bu, nx, nu: dynamics.transition_points(
+        jnp.concatenate([bx, nx])[-bx.shape[0]:], jnp.concatenate([bu, nu])[-bu.shape[0]:]))(
+        st.dyn_prior.buffer_x, st.dyn_prior.buffer_u, x, u)
+    pts = pts.reshape(algo.M, -1, pts.shape[-1])
+    hist = jax.vmap(lambda p, g: gmm.fit(p, g, RL_CFG.dyn_em_iters, early_stop=True)[1])(
+        pts, st.dyn_prior.gmm)
+    ran = [int(np.sum(np.diff(np.asarray(h)) != 0)) + 1 for h in hist]
+    assert len(set(ran)) > 1, ran
+
+
+def test_em_conditions_auto_maps_on_cpu_with_early_stop(monkeypatch, task):
+    calls = []
+    real_map = jax.lax.map
+    monkeypatch.setattr(mdgps.jax.lax, "map", lambda f, xs: calls.append(1) or real_map(f, xs))
+    x = jnp.zeros((4, RL_CFG.num_samples, task.T, task.dX))
+    u = jnp.zeros((4, RL_CFG.num_samples, task.T, task.dU))
+    keys = jax.random.split(jax.random.PRNGKey(0), 4)
+    for early, want in ((True, 1), (False, 0)):
+        calls.clear()
+        cfg = dataclasses.replace(RL_CFG, dyn_em_conditions="auto", dyn_em_early_stop=early)
+        a = mdgps.MDGPS(task, task.labeled(), cfg)
+        jax.eval_shape(lambda k, xx, uu: a.update_priors(None, k, xx, uu), keys, x, u)
+        assert len(calls) == (want if jax.default_backend() == "cpu" else 0)

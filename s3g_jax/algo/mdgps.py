@@ -52,6 +52,7 @@ CostFn = Callable[[Array, Array, Array, Any, Array], Array]
 
 MODES = ("mdgps", "traj_opt")
 INITS = ("lqr", "pd")
+EM_CONDITIONS = ("auto", "vmap", "map")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -84,6 +85,11 @@ class MDGPSConfig:
     dyn_em_iters: int = 20  # at most this many EM iterations per update (exactly this many without early stop)
     dyn_em_early_stop: bool = False  # True: the reference's stop (likelihood fell, or changed by < 1e-5 relative)
     dyn_em_standardize: bool = False  # True: EM on per-dimension standardised points (gmm.fit; docs/fidelity.md)
+    # how the conditions' EM fits run: "vmap" (one batched EM; with early stop every condition runs
+    # until the slowest has stopped; the default, as every result here was run), "map" (one condition
+    # after the other, lax.map: each stops on its own; faster on a CPU with dyn_em_early_stop, the same
+    # EM up to float32 rounding), "auto" (map with early stop on a CPU, else vmap)
+    dyn_em_conditions: str = "vmap"
     dyn_regularization: float = 1e-6
     # network policy and S-step (reference 4.9)
     hidden: Tuple[int, ...] = (40, 40)
@@ -134,6 +140,7 @@ class MDGPSConfig:
         need(self.linearization in ("jacobian", "regression"), "linearization",
              "must be 'jacobian' or 'regression'")
         need(self.backend in rollout.BACKENDS, "backend", f"must be one of {rollout.BACKENDS}")
+        need(self.dyn_em_conditions in EM_CONDITIONS, "dyn_em_conditions", f"must be one of {EM_CONDITIONS}")
         need(not self.keep_best or self.mode == "traj_opt", "keep_best",
              "needs mode='traj_opt' (a network policy is distilled from every controller, not chosen among them)")
         return self
@@ -242,6 +249,21 @@ class MDGPS:
         c = self.config
         return dyn_lib.update_prior(prior, key, x, u, self.num_clusters, c.dyn_em_iters, c.dyn_max_samples,
                                     fresh=fresh, early_stop=c.dyn_em_early_stop, standardize=c.dyn_em_standardize)
+
+    def update_priors(self, prior, keys: Array, x: Array, u: Array, fresh=None) -> dyn_lib.DynamicsPrior:
+        """``update_prior`` for every condition: prior with a leading M axis (or None); keys: [M, 2];
+        x: [M, N, T, dX]; u: [M, N, T, dU]; fresh: a scalar flag shared by the conditions (or None).
+        The EM fits run batched or one after the other as ``dyn_em_conditions`` says (the same result)."""
+        c = self.config
+        one = lambda p, k, xm, um: self.update_prior(p, k, xm, um, fresh=fresh)
+        mode = c.dyn_em_conditions
+        if mode == "auto":
+            mode = "map" if c.dyn_em_early_stop and jax.default_backend() == "cpu" else "vmap"
+        if mode == "vmap":
+            return jax.vmap(one)(prior, keys, x, u)
+        if prior is None:
+            return jax.lax.map(lambda a: one(None, *a), (keys, x, u))
+        return jax.lax.map(lambda a: one(*a), (prior, keys, x, u))
 
     def initial_state_vectors(self) -> Array:
         """x_0 of every condition, [M, dX]."""
@@ -454,8 +476,7 @@ class MDGPS:
 
         # (one code path with a traced "fresh" flag, not lax.cond: under vmap over seeds the flag is
         # batched and a cond would run both EM fits)
-        dyn_prior = jax.vmap(lambda p, k, x, u: self.update_prior(p, k, x, u, fresh=first))(
-            state.dyn_prior, prior_keys, traj.x, traj.u)
+        dyn_prior = self.update_priors(state.dyn_prior, prior_keys, traj.x, traj.u, fresh=first)
         dynamics = jax.vmap(lambda x, u, p: dyn_lib.fit(x, u, p, c.dyn_regularization))(traj.x, traj.u, dyn_prior)
 
         # 4. cost model; the previous cost on the current samples for the step-size rule
