@@ -32,6 +32,7 @@ import dataclasses
 import functools
 from typing import Any, Callable, NamedTuple, Optional, Tuple
 
+import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -253,7 +254,10 @@ class MDGPS:
     def update_priors(self, prior, keys: Array, x: Array, u: Array, fresh=None) -> dyn_lib.DynamicsPrior:
         """``update_prior`` for every condition: prior with a leading M axis (or None); keys: [M, 2];
         x: [M, N, T, dX]; u: [M, N, T, dU]; fresh: a scalar flag shared by the conditions (or None).
-        The EM fits run batched or one after the other as ``dyn_em_conditions`` says (the same result)."""
+        The EM fits run batched or one after the other as ``dyn_em_conditions`` says (the same EM, to
+        float32 rounding)."""
+        chex.assert_rank([x, u], 4)
+        chex.assert_equal_shape_prefix([keys, x, u], 1)
         c = self.config
         one = lambda p, k, xm, um: self.update_prior(p, k, xm, um, fresh=fresh)
         mode = c.dyn_em_conditions
