@@ -143,7 +143,7 @@ def make_config(task_name: str, backend: str, em_conditions: Optional[str] = Non
     conf = experiments.get(task_name)
     if em_conditions is not None:
         conf = dataclasses.replace(conf, **{m: dataclasses.replace(getattr(conf, m), dyn_em_conditions=em_conditions)
-                                            for m in ("rl", "s3g", "regression", "oracle")})
+                                            for m in methods.METHODS})
     return dataclasses.replace(conf, backend=backend)
 
 

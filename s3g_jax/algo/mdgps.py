@@ -265,9 +265,7 @@ class MDGPS:
             mode = "map" if c.dyn_em_early_stop and jax.default_backend() == "cpu" else "vmap"
         if mode == "vmap":
             return jax.vmap(one)(prior, keys, x, u)
-        if prior is None:
-            return jax.lax.map(lambda a: one(None, *a), (keys, x, u))
-        return jax.lax.map(lambda a: one(*a), (prior, keys, x, u))
+        return jax.lax.map(lambda a: one(*a), (prior, keys, x, u))  # a None prior maps to None
 
     def initial_state_vectors(self) -> Array:
         """x_0 of every condition, [M, dX]."""
