@@ -319,8 +319,7 @@ def cmd_envs(args):
             M = envs.num_mdps(p)
             pol = LinearGaussianPolicy(jnp.zeros((M, task.T, task.dU, task.dX)), jnp.zeros((M, task.T, task.dU)),
                                        jnp.tile(jnp.eye(task.dU) * 0.1, (M, task.T, 1, 1)))
-            tr = jax.jit(lambda p, pol, k: rollout.sample(task, p, pol, k, 2, labeled=True))(
-                p, pol, jax.random.PRNGKey(0))
+            tr = rollout.compiled_sample(task, 2, labeled=True)(p, pol, jax.random.PRNGKey(0))
             print(f"  random controller: mean true cost {float(tr.cost.sum(-1).mean()):.3g}, success "
                   f"{float(np.mean(jax.vmap(jax.vmap(task.success))(tr.x))):.2f}")
 

@@ -7,6 +7,7 @@ test to the states. It never feeds anything back into training.
 
 from __future__ import annotations
 
+import functools
 from typing import Union
 
 import chex
@@ -103,6 +104,15 @@ def trial_success(task: Task, params, policy: Union[LinearGaussianPolicy, Networ
     return {n: any_of_n(trials[:, :, :n].reshape(ok.shape[0], num_trials * n), n) for n in ns}
 
 
+@functools.lru_cache(maxsize=64)
+def _compiled_success_rate(task: Task, num_rollouts: int, backend: str, smooth_noise: bool, noise_scale: float):
+    """``jax.jit`` of :func:`success_rate` for one task and setting, built once: a fresh ``jit``
+    per call would trace the rollout again for every run evaluated (seconds each; tasks compare
+    by identity)."""
+    return jax.jit(lambda p, pol, k: success_rate(task, p, pol, k, num_rollouts, backend, smooth_noise,
+                                                  noise_scale))
+
+
 def evaluate(task: Task, policy, key: jax.Array, num_rollouts: int, backend: str = "mjx",
              smooth_noise: bool = True, noise: bool = True) -> dict:
     """Success over the labeled, unlabeled and test-sweep MDPs (host numpy arrays).
@@ -111,7 +121,7 @@ def evaluate(task: Task, policy, key: jax.Array, num_rollouts: int, backend: str
     """
     n = num_rollouts if noise else 1
     scale = 1.0 if noise else 0.0
-    run = jax.jit(lambda p, pol, k: success_rate(task, p, pol, k, n, backend, smooth_noise, scale))
+    run = _compiled_success_rate(task, n, backend, smooth_noise, scale)
     out = {}
     for i, (name, params) in enumerate(
             (("labeled", task.labeled()), ("unlabeled", task.unlabeled()), ("test", task.test_sweep()))):

@@ -146,6 +146,19 @@ def sample(
                    noise_scale, backend, nthread)
 
 
+@functools.lru_cache(maxsize=64)
+def compiled_sample(task: Task, num_samples: int, *, labeled: bool = False, smooth_noise: bool = True,
+                    noise_sigma: float = 2.0, noise_scale: float = 1.0, backend: str = "mjx"):
+    """``jax.jit`` of :func:`sample` with its settings fixed: ``f(params, policy, key) -> Trajectories``.
+
+    Built once per task and settings (tasks compare by identity) and shared: a fresh ``jit`` per
+    call traces the rollout again (seconds with MJX: its reset alone is hundreds of operations),
+    once for every run, seed or evaluation that samples."""
+    return jax.jit(lambda params, policy, key: sample(
+        task, params, policy, key, num_samples, labeled=labeled, smooth_noise=smooth_noise,
+        noise_sigma=noise_sigma, noise_scale=noise_scale, backend=backend))
+
+
 def _sample(task, params, policy, key, N, labeled, smooth_noise, noise_sigma, noise_scale, backend, nthread):
     M, T, dU = _num_mdps(params), task.T, task.dU
     B = M * N

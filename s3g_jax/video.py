@@ -174,8 +174,8 @@ def _policy_for(policy, M: int, mdp: int):
 
 
 def _sample(task, params_one, policy, key, n, noise, backend, smooth_noise):
-    run = jax.jit(lambda p, pol, k: rollout.sample(task, p, pol, k, n, labeled=False, smooth_noise=smooth_noise,
-                                                   noise_scale=1.0 if noise else 0.0, backend=backend))
+    run = rollout.compiled_sample(task, n, labeled=False, smooth_noise=smooth_noise,
+                                  noise_scale=1.0 if noise else 0.0, backend=backend)
     return run(params_one, policy, key)
 
 

@@ -56,6 +56,15 @@ INITS = ("lqr", "pd")
 EM_CONDITIONS = ("auto", "vmap", "map")
 
 
+@functools.lru_cache(maxsize=64)
+def _compiled_initial_states(task):
+    """``jax.jit`` of x_0 for a batch of MDPs of ``task`` ([M] params, [M, 2] keys -> [M, dX]), built
+    once per task. Compiled, because op by op the MJX reset costs hundreds of small compilations;
+    built once, because a fresh ``jit`` traces the reset again (seconds) for every trainer, seed
+    and ``init`` (tasks compare by identity)."""
+    return jax.jit(lambda p, k: jax.vmap(task.state_vector)(jax.vmap(task.reset)(p, k)))
+
+
 @dataclasses.dataclass(frozen=True)
 class MDGPSConfig:
     """Settings of one MDGPS (or trajectory-optimisation) run. Defaults: reference 1.4."""
@@ -270,9 +279,7 @@ class MDGPS:
     def initial_state_vectors(self) -> Array:
         """x_0 of every condition, [M, dX]."""
         keys = jax.random.split(jax.random.PRNGKey(0), self.M)
-        # Compiled: run op by op, the MJX reset costs hundreds of small compilations.
-        reset = jax.jit(lambda p, k: jax.vmap(self.task.state_vector)(jax.vmap(self.task.reset)(p, k)))
-        return reset(self.params, keys)
+        return _compiled_initial_states(self.task)(self.params, keys)
 
     def initial_controllers(self, x0: Array) -> LinearGaussianPolicy:
         c, task = self.config, self.task

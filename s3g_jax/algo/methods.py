@@ -206,9 +206,8 @@ def fit_regression_cost(task, config, algo_rl, rl_state, demo_traj, context_fn, 
     controllers, all in the labeled MDPs), then frozen."""
     rc = config.regression_fit
     k_init, k_fit, k_net = jax.random.split(key, 3)
-    sample = jax.jit(lambda p, pol, k: rollout.sample(task, p, pol, k, config.num_demos, labeled=True,
-                                                      smooth_noise=algo_rl.config.smooth_noise,
-                                                      backend=algo_rl.config.backend))
+    sample = rollout.compiled_sample(task, config.num_demos, labeled=True, smooth_noise=algo_rl.config.smooth_noise,
+                                     backend=algo_rl.config.backend)
     init_traj = sample(algo_rl.params, algo_rl.initial_controllers(algo_rl.initial_state_vectors()), k_init)
     xs = jnp.concatenate([demo_traj.x, init_traj.x], axis=1)
     us = jnp.concatenate([demo_traj.u, init_traj.u], axis=1)

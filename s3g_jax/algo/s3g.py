@@ -216,10 +216,9 @@ def make_demos(task: Task, algo_rl: mdgps.MDGPS, state_rl: mdgps.MDGPSState, key
     regression may use: they come from labeled MDPs).
     """
     policy = algo_rl.final_policy(state_rl)
-    # Compiled: run op by op, the MJX reset alone costs hundreds of small compilations.
-    traj = jax.jit(lambda p, pol, k: rollout.sample(
-        task, p, pol, k, num_demos, labeled=True, smooth_noise=algo_rl.config.smooth_noise,
-        noise_sigma=algo_rl.config.noise_sigma, backend=algo_rl.config.backend))(algo_rl.params, policy, key)
+    sample = rollout.compiled_sample(task, num_demos, labeled=True, smooth_noise=algo_rl.config.smooth_noise,
+                                     noise_sigma=algo_rl.config.noise_sigma, backend=algo_rl.config.backend)
+    traj = sample(algo_rl.params, policy, key)
     if algo_rl.uses_net:
         proposals = algo_rl.linearize(state_rl.policy, state_rl.policy_var, traj)
     else:
