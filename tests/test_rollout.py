@@ -8,7 +8,7 @@ from scipy.ndimage import gaussian_filter1d
 
 import s3g_jax.envs as envs
 from s3g_jax.policy.networks import MLP
-from s3g_jax.rollout import sample, smooth
+from s3g_jax.rollout import compiled_sample, sample, smooth
 from s3g_jax.types import LinearGaussianPolicy, NetworkPolicy
 
 TASK = "reacher_mass"
@@ -46,6 +46,19 @@ def test_shapes_and_determinism(task, lg, sampler):
     assert a.cost.shape == (4, 3, task.T)
     np.testing.assert_array_equal(np.asarray(a.x), np.asarray(b.x))
     assert not np.allclose(np.asarray(a.x), np.asarray(c.x))
+
+
+def test_compiled_sample_is_built_once_per_setting_and_equals_sample(task, lg, sampler):
+    """One jitted sampler per (task, settings), shared by every caller (no retrace per run),
+    giving what ``sample`` gives."""
+    run = compiled_sample(task, 3, labeled=True)
+    assert compiled_sample(task, 3, labeled=True) is run
+    assert compiled_sample(task, 3, labeled=False) is not run
+    assert compiled_sample(envs.make("obstacle"), 3, labeled=True) is not run
+    p, key = task.labeled(), jax.random.PRNGKey(5)
+    a, b = run(p, lg, key), sampler(p, lg, key)
+    for name in ("x", "u", "cost"):
+        np.testing.assert_allclose(np.asarray(getattr(a, name)), np.asarray(getattr(b, name)), rtol=1e-6, atol=1e-6)
 
 
 def test_actions_follow_controller(task, lg, sampler):
