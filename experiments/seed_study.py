@@ -25,7 +25,7 @@ import time
 
 import numpy as np
 
-METHODS = ("rl", "regression", "s3g", "oracle")
+from s3g_jax.algo.methods import METHODS
 
 
 def parse_variant(text: str) -> tuple[str, list]:
