@@ -25,6 +25,7 @@ a resumed run ends bit-identical to an uninterrupted one on the same machine.
 
 from __future__ import annotations
 
+import concurrent.futures
 import dataclasses
 import hashlib
 import json
@@ -588,12 +589,14 @@ def _check_finite(run: dict, i: int, host: dict) -> None:
             f"{', '.join(bad)}; {kept}. Try a smaller step (kl_step) or different settings")
 
 
-def _record(run: dict, i: int, host: dict, state, elapsed: float, compile_s: float) -> dict:
+def _record(run: dict, i: int, host: dict, state, elapsed: float, compile_s: float, saved: bool = False) -> dict:
     """Checkpoint ``state`` after iteration ``i`` and log its metrics row (``host``, checked finite).
 
     ``run``: label, method, iterations, ckpt, metrics_path, history, writer, per_iter.
+    ``saved``: the checkpoint was written already (``_save_seeds``); only the row is logged.
     """
-    run["ckpt"].save(i + 1, state)
+    if not saved:
+        run["ckpt"].save(i + 1, state)
     row = _summary_row(i, host, (i + 1) * run["per_iter"], elapsed, compile_s)
     with open(run["metrics_path"], "a") as f:
         f.write(json.dumps(row) + "\n")
@@ -755,6 +758,26 @@ def train_seeds(task_name: str, method: str, config=None, seeds=(0, 1, 2), out_d
     return trained
 
 
+SAVE_THREADS = 8
+"""Threads writing the seeds' checkpoints of one batched iteration at once (``_save_seeds``)."""
+
+
+def _save_seeds(pool, runs: list, i: int, stacked) -> None:
+    """Write every seed's checkpoint after iteration ``i``, the seeds' saves side by side.
+
+    ``stacked``: the host copy of the batched state (leading seed axis). Each seed has its own
+    checkpoint directory and manager, and the writes and hashes wait on files, not on Python,
+    so the saves overlap; any error of one is raised here, after all have ended.
+    """
+    def save(k):
+        runs[k]["ckpt"].save(i + 1, jax.tree.map(lambda a: np.asarray(a[k]), stacked))
+
+    futures = [pool.submit(save, k) for k in range(len(runs))]
+    concurrent.futures.wait(futures)
+    for f in futures:
+        f.result()
+
+
 def _train_batched(task_name, method, config, seeds, out_dirs, trainers, ckpts, resume, progress, stop_after,
                    evaluate) -> list:
     """The loop of ``train_seeds`` over S >= 2 seeds whose ``trainers`` share one iteration."""
@@ -778,6 +801,7 @@ def _train_batched(task_name, method, config, seeds, out_dirs, trainers, ckpts, 
             for s, t, ckpt, p, h in zip(seeds, trainers, ckpts, paths, histories)]
     end = trainers[0].iterations if stop_after is None else min(trainers[0].iterations, stop_after)
     ran = 0
+    pool = concurrent.futures.ThreadPoolExecutor(max_workers=min(len(runs), SAVE_THREADS))
     try:
         for i in range(start, end):
             t0 = time.perf_counter()
@@ -788,13 +812,13 @@ def _train_batched(task_name, method, config, seeds, out_dirs, trainers, ckpts, 
             hosts = [parallel.select_seed(host, k) for k in range(len(runs))]
             for run, h in zip(runs, hosts):  # every seed checked before any is checkpointed
                 _check_finite(run, i, h)
-            saved = jax.device_get(new_state)
-            rows = [_record(run, i, h, jax.tree.map(lambda a: np.asarray(a[k]), saved), elapsed, compile_s)
-                    for k, (run, h) in enumerate(zip(runs, hosts))]
+            _save_seeds(pool, runs, i, jax.device_get(new_state))
+            rows = [_record(run, i, h, None, elapsed, compile_s, saved=True) for run, h in zip(runs, hosts)]
             state = new_state
             bar.update(i, {**rows[0], "success_train": float(np.mean([r["success_train"] for r in rows]))})
             ran += 1
     finally:
+        pool.shutdown()
         for ckpt in ckpts:
             ckpt.close()
     return [_finish(t, method, config, s, d, mdgps.commit(parallel.select_seed(state, k)), run["history"], start,

@@ -272,3 +272,35 @@ def test_trajectory_only_s3g_from_a_trajectory_only_rl_run(tmp_path):
     assert result.trainer.algo.algo.context_fn is None
     assert len(result.history) == 2 and np.isfinite(result.history[-1]["cost"])
     assert set(read(str(tmp_path / "s3g" / "eval.json"))) == {"labeled", "unlabeled", "test", "test_values"}
+
+
+def test_save_seeds_writes_every_seed_and_raises_a_failed_save(tmp_path):
+    """The batched loop's checkpoint writes run side by side: every seed's checkpoint is its own
+    slice of the stacked state, and one seed's failed save is raised after all have ended."""
+    import concurrent.futures
+
+    stacked = {"a": np.arange(12.0).reshape(3, 4), "b": np.arange(3)}
+    runs = [{"ckpt": train._Checkpoints(str(tmp_path / f"s{k}"))} for k in range(3)]
+    with concurrent.futures.ThreadPoolExecutor(2) as pool:
+        train._save_seeds(pool, runs, 4, stacked)
+    abstract = jax.tree.map(lambda a: jax.ShapeDtypeStruct(a.shape[1:], a.dtype), stacked)
+    for k, run in enumerate(runs):
+        step, got = run["ckpt"].restore_latest(abstract)
+        assert step == 5
+        np.testing.assert_array_equal(got["a"], stacked["a"][k])
+        assert int(got["b"]) == k
+        run["ckpt"].close()
+
+    class Broken:
+        def __init__(self):
+            self.saved = []
+
+        def save(self, step, state):
+            if int(state["b"]) == 1:
+                raise OSError("disk full")
+            self.saved.append(int(state["b"]))
+
+    broken = Broken()
+    with concurrent.futures.ThreadPoolExecutor(2) as pool, pytest.raises(OSError, match="disk full"):
+        train._save_seeds(pool, [{"ckpt": broken} for _ in range(3)], 0, stacked)
+    assert sorted(broken.saved) == [0, 2]
