@@ -10,11 +10,12 @@ from experiments.base import ExperimentConfig, RegressionConfig
 # came from its iteration 30). Here 20 iterations x 30 samples: with 20 samples per iteration the
 # per-step regression of x' on [x; u] (24 inputs and a bias) is underdetermined and leans on the
 # GMM prior; with 30 the mean controller clears the labeled wall in 14 of 15 runs (30 x 20: 9 of
-# 12), docs/fidelity.md. min_step_mult 0.3 where the original has 0.1: the multiplier reaches its
-# floor within a few iterations in every seed, and at 0.1 (a KL of 20 per iteration) 2 of 12 seeds
-# never learned to clear the labeled wall on an earlier model.
+# 12), docs/fidelity.md. min_step_mult 1.0 (the floor of the original's own S3G cheetah config)
+# where its RL config has 0.1: the multiplier reaches its floor within a few iterations in every
+# seed, and a low floor lets some seeds settle where the cheetah does not jump: at 0.1, 2 of 12
+# seeds never cleared the labeled wall (an earlier model); at 0.3, 2 of 32; at 1.0, none of 32.
 RL = MDGPSConfig(
-    mode="traj_opt", iterations=20, num_samples=30, kl_step=1.0, min_step_mult=0.3, max_step_mult=10.0,
+    mode="traj_opt", iterations=20, num_samples=30, kl_step=1.0, min_step_mult=1.0, max_step_mult=10.0,
     entropy_weight=1.0, init="lqr", init_gains=0.0, init_var=1e-2,
     dyn_max_clusters=20, dyn_min_samples_per_cluster=40, dyn_max_samples=30, dyn_em_iters=20,
     dyn_em_early_stop=False,  # exactly 20 EM iterations, not ref 4.7's stop (docs/fidelity.md)

@@ -413,11 +413,7 @@ def write_outputs(all_results, out_dir, seeds, wall, jobs=1, echo=True, timeline
          + (f", {jobs} jobs at a time." if jobs > 1 else ".") if wall is not None
          else "Built from finished run directories, without training (`--collect`, `--reevaluate`)."),
     ]
-    if labeled:
-        text += ["", "The RL policy in its own labeled MDPs, the same evaluation, per seed and mean:", "",
-                 "| task | per seed | mean |", "|---|---|---|"]
-        text += [f"| {t} | {' / '.join(f'{v:.0f}' for v in d['per_seed'])} % | {d['mean']:.0f} % |"
-                 for t, d in labeled.items()]
+    text += _labeled_lines(labeled)
     with open(os.path.join(out_dir, f"{stem}.md"), "w") as f:
         f.write("\n".join(text) + "\n")
     with open(os.path.join(out_dir, f"{stem}.json"), "w") as f:
@@ -610,33 +606,61 @@ def reevaluate(runs_dir, out_dir, tasks=None, num_trials=20, rollouts_per_trial=
                       figure_stem=f"figure3_trials{n}")
 
 
+def _labeled_lines(labeled: dict) -> list:
+    """The table of the RL policy's success in its own labeled MDPs (issue bar), as markdown lines."""
+    if not labeled:
+        return []
+    return ["", "The RL policy in its own labeled MDPs, the same evaluation, per seed and mean:", "",
+            "| task | per seed | mean |", "|---|---|---|",
+            *(f"| {t} | {' / '.join(f'{v:.0f}' for v in d['per_seed'])} % | {d['mean']:.0f} % |"
+              for t, d in labeled.items())]
+
+
 def merge(paths, out_dir):
-    """Join the table1.json files of separate runs (e.g. one task per machine call) into one table."""
-    summary, seeds, walls, machine = {}, None, [], None
+    """Join the table1.json files of separate runs (e.g. one task per machine call) into one table.
+
+    A task's rows (and its RL policy's labeled-MDP success) come from the LAST file that has it.
+    The wall time is the sum of the files' when their tasks are disjoint; when a later file
+    replaces an earlier one's task, it is not known (None), and each file's tasks and wall time
+    are listed instead."""
+    summary, labeled, seeds, machine, sources = {}, {}, None, None, []
     for p in paths:
         with open(p) as f:
             d = json.load(f)
         summary.update(d["summary"])
+        labeled.update(d.get("rl_labeled") or {})
         seeds, machine = d["seeds"], d["machine"]
-        walls.append(d.get("wall_seconds"))  # None for a table built by --collect
-    wall = None if None in walls else float(sum(walls))
+        sources.append((sorted(d["summary"]), d.get("wall_seconds"), d.get("machine")))  # None: built by --collect
+    walls = [w for _, w, _ in sources]
+    disjoint = sum(len(t) for t, _, _ in sources) == len({x for t, _, _ in sources for x in t})
+    wall = None if None in walls or not disjoint else float(sum(walls))
     cols = _columns({m for t in summary.values() for m in t})
     rows = _header(cols)
     for task_name in experiments.TASKS:
         if task_name not in summary:
             continue
         rows.append(f"| {task_name} | " + " | ".join(_cells(task_name, cols, summary[task_name].get)) + " |")
+    if wall is not None:
+        wall_text = [f"Wall time of the runs: {wall / 60:.1f} min on {machine}."]
+    elif not disjoint:
+        wall_text = ["Wall time of the runs: not known as one number (a later run replaced rows of an earlier one; "
+                     "each task's rows are from the last run that has it). The runs, in order:", ""]
+        wall_text += [f"- {', '.join(t)}: " + (f"{w / 60:.1f} min on {m}" if w is not None else "wall time not known")
+                      for t, w, m in sources]
+    else:
+        wall_text = ["Wall time of the runs: not known (a merged table was collected from finished runs)."]
     text = ["# Table 1: success over each task's test sweep", "",
             f"Mean ± standard deviation over {len(seeds)} training seeds ({', '.join(map(str, seeds))}); each "
             "policy's mean evaluated in every MDP of the test sweep (a superset of the labeled and unlabeled MDPs, "
             "paper 5.2); sample budgets as the paper's Table 2. The paper's numbers are beside ours.", "", *rows, "",
-            f"Wall time of the runs: {wall / 60:.1f} min on {machine}." if wall is not None else
-            "Wall time of the runs: not known (a merged table was collected from finished runs)."]
+            *wall_text, *_labeled_lines(labeled)]
     os.makedirs(out_dir, exist_ok=True)
     with open(os.path.join(out_dir, "table1.md"), "w") as f:
         f.write("\n".join(text) + "\n")
     with open(os.path.join(out_dir, "table1.json"), "w") as f:
-        json.dump({"seeds": seeds, "summary": summary, "wall_seconds": wall, "machine": machine}, f, indent=1)
+        json.dump({"seeds": seeds, "summary": summary, "wall_seconds": wall, "machine": machine,
+                   "rl_labeled": labeled,
+                   "sources": [{"tasks": t, "wall_seconds": w, "machine": m} for t, w, m in sources]}, f, indent=1)
     print("\n".join(text))
 
 

@@ -174,26 +174,40 @@ def test_batched_seeds_table(tmp_path):
         assert json.load(f)["rl_dir"] == os.path.join("..", "rl")
 
 
-def test_merge_joins_tables_and_keeps_a_collected_tables_unknown_wall_time(tmp_path):
+def test_merge_joins_tables_later_rows_win_and_wall_times_add_only_for_disjoint_tasks(tmp_path):
     row = lambda *per_seed: {"mean": sum(per_seed) / len(per_seed), "std": 0.0, "per_seed": list(per_seed)}
     a = {"seeds": [0, 1], "summary": {"obstacle": {"rl": row(50.0, 50.0)}, "reacher_mass": {"rl": row(80.0, 90.0)}},
          "wall_seconds": 120.0, "machine": "m"}
     b = {"seeds": [0, 1], "summary": {"obstacle": {"rl": row(100.0, 100.0)}}, "wall_seconds": 60.0, "machine": "m"}
+    a["rl_labeled"] = {"obstacle": {"mean": 50.0, "per_seed": [0.0, 100.0]},
+                       "reacher_mass": {"mean": 100.0, "per_seed": [100.0, 100.0]}}
+    b["rl_labeled"] = {"obstacle": {"mean": 100.0, "per_seed": [100.0, 100.0]}}
+    c = {"seeds": [0, 1], "summary": {"cheetah_jump": {"rl": row(10.0, 30.0)}}, "wall_seconds": 30.0, "machine": "m"}
     paths = []
-    for name, d in (("a", a), ("b", b)):
+    for name, d in (("a", a), ("b", b), ("c", c)):
         paths.append(str(tmp_path / f"{name}.json"))
         with open(paths[-1], "w") as f:
             json.dump(d, f)
-    table1.merge(paths, str(tmp_path / "out"))
+    # disjoint tasks: the wall times add up
+    table1.merge([paths[0], paths[2]], str(tmp_path / "out0"))
+    assert json.load(open(tmp_path / "out0" / "table1.json"))["wall_seconds"] == 150.0
+    assert "2.5 min on m" in open(tmp_path / "out0" / "table1.md").read()
+    # b replaces a's obstacle rows and its RL policy's labeled success; the wall time is per run
+    table1.merge(paths[:2], str(tmp_path / "out"))
     merged = json.load(open(tmp_path / "out" / "table1.json"))
     assert merged["summary"]["obstacle"]["rl"]["per_seed"] == [100.0, 100.0]  # the later file's row wins
     assert merged["summary"]["reacher_mass"]["rl"]["mean"] == 85.0
-    assert merged["wall_seconds"] == 180.0
+    assert merged["rl_labeled"]["obstacle"]["per_seed"] == [100.0, 100.0]
+    assert merged["rl_labeled"]["reacher_mass"]["mean"] == 100.0
+    assert merged["wall_seconds"] is None
+    assert [s["tasks"] for s in merged["sources"]] == [["obstacle", "reacher_mass"], ["obstacle"]]
     text = open(tmp_path / "out" / "table1.md").read()
-    assert "| obstacle | 100 ± 0% | 65% |" in text and "3.0 min on m" in text
+    assert "| obstacle | 100 ± 0% | 65% |" in text
+    assert "- obstacle, reacher_mass: 2.0 min on m" in text and "- obstacle: 1.0 min on m" in text
+    assert "| obstacle | 100 / 100 % | 100 % |" in text and "| reacher_mass | 100 / 100 % | 100 % |" in text
     a["wall_seconds"] = None  # a table built by --collect has no wall time
     with open(paths[0], "w") as f:
         json.dump(a, f)
-    table1.merge(paths, str(tmp_path / "out2"))
+    table1.merge([paths[0], paths[2]], str(tmp_path / "out2"))
     assert json.load(open(tmp_path / "out2" / "table1.json"))["wall_seconds"] is None
     assert "not known" in open(tmp_path / "out2" / "table1.md").read()
