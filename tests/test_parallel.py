@@ -27,6 +27,7 @@ import s3g_jax.envs as envs
 from s3g_jax import parallel
 from s3g_jax.algo import mdgps
 from s3g_jax.algo import s3g as s3g_lib
+from s3g_jax.control import lqg
 
 from test_mdgps import assert_networks_close, assert_trees_close
 
@@ -96,11 +97,28 @@ def separate_runs(algo, keys, iterations=ITERS):
     return out
 
 
+def assert_linearisations_close(got, want, rtol=RTOL, what=""):
+    """The network's local linear-Gaussian fits (``PrevModel.lin`` [M, T, ...]) agree where the
+    states go: their mean actions K_t x_t + k_t at the forward-mean states x_t of ``want``'s
+    previous controller under its fitted dynamics, and their covariances.
+
+    K and k are not compared entry by entry: the reacher's observation has constant entries (the
+    target's position), whose K columns trade off against k along a direction the fit leaves
+    almost free, so two programs that sum in another order move them apart (seen: 30 % on a few
+    such entries on one CPU type) while K x + k stays put."""
+    mean, _ = jax.vmap(lqg.forward)(want.dynamics, want.new_traj)  # [M, T, dX + dU]
+    x = mean[..., :want.lin.K.shape[-1]]
+    act = lambda lin: np.asarray(jnp.einsum("mtux,mtx->mtu", lin.K, x) + lin.k)
+    assert_trees_close(act(got.lin), act(want.lin), rtol=rtol, what=f"{what}.prev.lin K x + k")
+    assert_trees_close(got.lin.cov, want.lin.cov, rtol=rtol, what=f"{what}.prev.lin.cov")
+
+
 def assert_states_close(algo, got, want, rtol=RTOL, what="", network_derived=True):
     """Two states of one seed agree: every leaf to float32 rounding, the network by its
     actions (its raw weights on constant observation entries drift, see test_mdgps).
 
-    network_derived=False skips the network's linearisations too (S3G's proposal archive, the
+    The network's previous linearisation is compared by its actions (``assert_linearisations_close``).
+    network_derived=False skips the network's linearisations altogether (S3G's proposal archive, the
     previous reference controller): the weights on the observation's constant entries give them
     K columns that vary with that drift (a program that sums in another order, e.g. sharded)."""
     pol = parallel.policy_algo(algo)
@@ -108,8 +126,10 @@ def assert_states_close(algo, got, want, rtol=RTOL, what="", network_derived=Tru
         skip = () if network_derived else (".proposals",)
         assert_trees_close(got._replace(policy=None), want._replace(policy=None), rtol=rtol, what=what, skip=skip)
         got, want = got.policy, want.policy
-    skip = (".policy", ".opt_state") + (() if network_derived else (".prev.lin",))
+    skip = (".policy", ".opt_state", ".prev.lin")
     assert_trees_close(got, want, rtol=rtol, what=what, skip=skip)
+    if network_derived:
+        assert_linearisations_close(got.prev, want.prev, rtol=rtol, what=what)
     assert_networks_close(pol, got, want, rtol=rtol, what=what)
     np.testing.assert_array_equal(np.asarray(got.opt_state[0].count), np.asarray(want.opt_state[0].count))
 
