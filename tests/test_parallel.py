@@ -113,6 +113,15 @@ def assert_linearisations_close(got, want, rtol=RTOL, what=""):
     assert_trees_close(got.lin.cov, want.lin.cov, rtol=rtol, what=f"{what}.prev.lin.cov")
 
 
+def assert_proposals_close(got, want, rtol=RTOL, what=""):
+    """S3G's proposal archive (network linearisations, [K_cap, T, ...]) compared by its mean
+    actions K_t x_t + k_t at every archived sample's states of ``want`` (as the importance weights
+    use them), for the reason of ``assert_linearisations_close``."""
+    x = want.samples.x  # [Ns, T, dX]
+    act = lambda p: np.asarray(jnp.einsum("ktux,ntx->kntu", p.K, x) + p.k[:, None])
+    assert_trees_close(act(got.proposals), act(want.proposals), rtol=rtol, what=f"{what}.proposals K x + k")
+
+
 def assert_states_close(algo, got, want, rtol=RTOL, what="", network_derived=True):
     """Two states of one seed agree: every leaf to float32 rounding, the network by its
     actions (its raw weights on constant observation entries drift, see test_mdgps).
@@ -123,8 +132,10 @@ def assert_states_close(algo, got, want, rtol=RTOL, what="", network_derived=Tru
     K columns that vary with that drift (a program that sums in another order, e.g. sharded)."""
     pol = parallel.policy_algo(algo)
     if isinstance(want, s3g_lib.S3GState):
-        skip = () if network_derived else (".proposals",)
-        assert_trees_close(got._replace(policy=None), want._replace(policy=None), rtol=rtol, what=what, skip=skip)
+        assert_trees_close(got._replace(policy=None), want._replace(policy=None), rtol=rtol, what=what,
+                           skip=(".proposals.K", ".proposals.k"))
+        if network_derived:
+            assert_proposals_close(got, want, rtol=rtol, what=what)
         got, want = got.policy, want.policy
     skip = (".policy", ".opt_state", ".prev.lin")
     assert_trees_close(got, want, rtol=rtol, what=what, skip=skip)
