@@ -589,13 +589,13 @@ def _check_finite(run: dict, i: int, host: dict) -> None:
             f"{', '.join(bad)}; {kept}. Try a smaller step (kl_step) or different settings")
 
 
-def _record(run: dict, i: int, host: dict, state, elapsed: float, compile_s: float, saved: bool = False) -> dict:
+def _record(run: dict, i: int, host: dict, state, elapsed: float, compile_s: float) -> dict:
     """Checkpoint ``state`` after iteration ``i`` and log its metrics row (``host``, checked finite).
 
     ``run``: label, method, iterations, ckpt, metrics_path, history, writer, per_iter.
-    ``saved``: the checkpoint was written already (``_save_seeds``); only the row is logged.
+    ``state`` None: the checkpoint was written already (``_save_seeds``); only the row is logged.
     """
-    if not saved:
+    if state is not None:
         run["ckpt"].save(i + 1, state)
     row = _summary_row(i, host, (i + 1) * run["per_iter"], elapsed, compile_s)
     with open(run["metrics_path"], "a") as f:
@@ -813,7 +813,7 @@ def _train_batched(task_name, method, config, seeds, out_dirs, trainers, ckpts, 
             for run, h in zip(runs, hosts):  # every seed checked before any is checkpointed
                 _check_finite(run, i, h)
             _save_seeds(pool, runs, i, jax.device_get(new_state))
-            rows = [_record(run, i, h, None, elapsed, compile_s, saved=True) for run, h in zip(runs, hosts)]
+            rows = [_record(run, i, h, None, elapsed, compile_s) for run, h in zip(runs, hosts)]
             state = new_state
             bar.update(i, {**rows[0], "success_train": float(np.mean([r["success_train"] for r in rows]))})
             ran += 1
