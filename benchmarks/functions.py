@@ -394,7 +394,7 @@ def ioc_rows(case: Case, inp, traj_new, args, log) -> List[Dict[str, Any]]:
         f"run {common.fmt_s(jt['run_s']):>9}  ({P} proposals x {cap + Nd} trajectories)")
 
     upd = jax.jit(lambda p, o, d, s, k: ioc.ioc_update(p, o, opt, fns, d, s, k, steps, ic.demo_batch_size,
-                                                       ic.sample_batch_size, ic.mono_weight)[:2])
+                                                       ic.sample_batch_size, ic.mono_weight, ic.mono_margin)[:2])
     jt = common.timed_jit(upd, params, opt.init(params), demos, samples, jax.random.PRNGKey(4), repeats=args.repeats)
     rows.append({**base, "function": "ioc_update", "jax": common.strip(jt), "steps": steps,
                  "config_steps": ic.iterations, "per_step_s": jt["run_s"] / steps,

@@ -44,12 +44,19 @@ VARIANTS = {"s3g_uniform": ("s3g", _with_ioc(importance_weights="uniform")),
             # the vision task only: conv features fine-tuned end to end (paper 5.2's second variant)
             "s3g_finetune": ("s3g", _with_ioc(train_conv=True)),
             # the reward updated in the first 20 S3G iterations only (the original's ioc_maxent_iter)
-            "s3g_reward20": ("s3g", _with_ioc(update_iterations=20))}
+            "s3g_reward20": ("s3g", _with_ioc(update_iterations=20)),
+            # the monotonic regulariser's margin cut from the original's 1 per step: a smaller
+            # scale of the learned cost, so less unequal partition-function weights
+            "s3g_margin01": ("s3g", _with_ioc(mono_margin=0.1)),
+            "s3g_margin001": ("s3g", _with_ioc(mono_margin=0.01)),
+            "s3g_margin001_uniform": ("s3g", _with_ioc(mono_margin=0.01, importance_weights="uniform"))}
 NAMES = {"rl": "RL policy", "regression": "reward regression", "s3g": "S3G", "oracle": "oracle",
          "s3g_uniform": "S3G, uniform weights",
          "s3g_original": "S3G, the original's weights",
          "s3g_original_demos": "S3G, the original's weights, demos in Z", "s3g_finetune": "S3G, conv fine-tuned",
-         "s3g_reward20": "S3G, reward kept after 20 iterations"}
+         "s3g_reward20": "S3G, reward kept after 20 iterations",
+         "s3g_margin01": "S3G, monotonic margin 0.1", "s3g_margin001": "S3G, monotonic margin 0.01",
+         "s3g_margin001_uniform": "S3G, monotonic margin 0.01, uniform weights"}
 
 
 def _columns(present):

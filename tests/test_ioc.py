@@ -168,6 +168,13 @@ def test_monotonic_regularizer_matches_loop():
     assert float(ioc.monotonic_regularizer(-2.0 * jnp.arange(7.0)[None])) == 0.0
     vm = jax.vmap(ioc.monotonic_regularizer)(jnp.stack([cq, cq]))
     np.testing.assert_allclose(vm, [ref, ref], rtol=1e-5)
+    # another margin, by the same loop; a fall of >= margin per step is free
+    for margin in (0.1, -0.5):
+        ref_m = sum(0.5 * max(0.0, cq[dd, t + 1] - cq[dd, t] + margin) ** 2
+                    for dd in range(3) for t in range(1, 6))
+        np.testing.assert_allclose(ioc.monotonic_regularizer(jnp.asarray(cq), margin), ref_m, rtol=1e-5)
+    assert float(ioc.monotonic_regularizer(-0.125 * jnp.arange(7.0)[None], 0.125)) == 0.0
+    assert float(ioc.monotonic_regularizer(-0.125 * jnp.arange(7.0)[None])) > 0.0
 
 
 def test_archive_append_ring_buffer():

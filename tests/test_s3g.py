@@ -303,6 +303,8 @@ def test_constant_importance_weights(run, steps, demos, poisoned, weights):
     assert np.all([np.all(np.isfinite(a)) for a in jax.tree.leaves(rewarded.cost_params)])
     with pytest.raises(ValueError, match="importance_weights"):
         dataclasses.replace(IOC_CFG, importance_weights="bogus").validate()
+    with pytest.raises(ValueError, match="'mono_margin'"):
+        dataclasses.replace(IOC_CFG, mono_margin=float("nan")).validate()
 
 
 @pytest.mark.slow  # a program of its own (about 2 minutes to compile on 2 cores)

@@ -24,6 +24,7 @@ the optimiser sees is the learned one. The demonstrations come from the labeled 
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import Any, NamedTuple, Optional, Tuple
 
 import jax
@@ -57,6 +58,9 @@ class IOCConfig:
     sample_batch_size: int = 5
     learning_rate: float = 1e-3
     mono_weight: float = 100.0  # the original's monotonic regulariser (0 switches it off)
+    # the fall per step it asks of the demos' cost (the original's 1; it sets the learned cost's
+    # scale, T^2 / 2 x margin along a demo, and so how unequal the partition weights are)
+    mono_margin: float = 1.0
     hidden: Tuple[int, ...] = (42, 42)
     feature_dim: int = 42
     wu: float = 1e-3  # fixed action weight of the learned cost
@@ -94,6 +98,8 @@ class IOCConfig:
             raise ValueError(f"config field 'learning_rate': must be > 0 (got {self.learning_rate!r})")
         if self.mono_weight < 0 or self.wu < 0:
             raise ValueError("config fields 'mono_weight' and 'wu' must be >= 0")
+        if not math.isfinite(self.mono_margin):
+            raise ValueError(f"config field 'mono_margin': must be a finite number (got {self.mono_margin!r})")
         if self.importance_weights not in IMPORTANCE_WEIGHTS:
             raise ValueError(f"config field 'importance_weights': must be one of {IMPORTANCE_WEIGHTS} "
                              f"(got {self.importance_weights!r})")
@@ -319,7 +325,7 @@ class S3G:
             demos = state.demos._replace(log_q=jnp.full_like(state.demos.log_q, EXCLUDED_LOG_Q))
         params, opt_state, m = ioc.ioc_update(
             state.cost_params, state.cost_opt_state, self.optimizer, self.fns, demos, samples, key,
-            c.iterations, c.demo_batch_size, c.sample_batch_size, c.mono_weight)
+            c.iterations, c.demo_batch_size, c.sample_batch_size, c.mono_weight, c.mono_margin)
         # the loss terms of the last step; the partition function's weight diagnostics averaged
         # over the update's steps (one minibatch's are noisy)
         metrics = {k: (jnp.mean(v) if k in ("ess", "demo_share") else v[-1]) for k, v in m.items()}

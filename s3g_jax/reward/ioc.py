@@ -2,7 +2,7 @@
 
   L(theta) = (1/Nd) sum_{d in D_demo} C_theta(tau_d)
              + log (1/Ns) sum_{j in D_samp} exp(-C_theta(tau_j)) / q(tau_j)
-             + mono_weight * R_mono(theta),
+             + mono_weight * R_mono(theta; mono_margin),
 
 with C_theta(tau) = sum_t c_theta(o_t, u_t) (``cost_net``; no factor 0.5), D_samp the
 demo minibatch together with the sample minibatch (the demos are part of the sample
@@ -233,19 +233,21 @@ def loss(demo_costs: Array, sample_costs: Array, sample_log_q: Array) -> Array:
     return jnp.mean(demo_costs) + log_partition(sample_costs, sample_log_q)
 
 
-def monotonic_regularizer(demo_quadratic_costs: Array) -> Array:
-    """Original's monotonicity penalty: demo costs should fall by >= 1 per step.
+def monotonic_regularizer(demo_quadratic_costs: Array, margin: float = 1.0) -> Array:
+    """Original's monotonicity penalty: demo costs should fall by >= ``margin`` per step.
 
-    sum_d sum_{t=1}^{T-2} 0.5 max(0, cq_{d,t+1} - cq_{d,t} + 1)^2 (steps t = 0 -> 1 excluded,
-    as in the original).
+    sum_d sum_{t=1}^{T-2} 0.5 max(0, cq_{d,t+1} - cq_{d,t} + margin)^2 (steps t = 0 -> 1
+    excluded, as in the original; its margin is 1).
 
     Args:
       demo_quadratic_costs: [Nd, T] quadratic part ||A phi + b||^2 of the per-step cost.
+      margin: the fall asked for per step (a negative margin lets the cost rise by up to
+        -margin per step unpenalised).
     """
     chex.assert_rank(demo_quadratic_costs, 2)
     cq = demo_quadratic_costs
     slope = cq[:, 2:] - cq[:, 1:-1]
-    return 0.5 * jnp.sum(jnp.square(jax.nn.relu(slope + 1.0)))
+    return 0.5 * jnp.sum(jnp.square(jax.nn.relu(slope + margin)))
 
 
 class IOCBatch(NamedTuple):
@@ -260,7 +262,7 @@ class IOCBatch(NamedTuple):
 
 
 def _ioc_terms(cost_params: PyTree, cost_fns: CostFns, demos: IOCBatch, samples: IOCBatch,
-               mono_weight: float):
+               mono_weight: float, mono_margin: float = 1.0):
     # One network pass over demos and samples together gives every trajectory's cost and the
     # demos' quadratic parts for the regulariser (cost_net.CostFns.trajectory_parts): fewer,
     # larger operations than a pass per set.
@@ -272,7 +274,7 @@ def _ioc_terms(cost_params: PyTree, cost_fns: CostFns, demos: IOCBatch, samples:
     demo_costs, sample_costs, cq = part_costs[:nd], part_costs[nd:], quad[:nd]
     part_log_q = jnp.concatenate([demos.log_q, samples.log_q])
     nll = loss(demo_costs, part_costs, part_log_q)
-    mono = monotonic_regularizer(cq)
+    mono = monotonic_regularizer(cq, mono_margin)
     total = nll + mono_weight * mono
     ess, demo_share = partition_diagnostics(jax.lax.stop_gradient(part_costs), part_log_q, nd)
     return total, {"loss": total, "nll": nll, "mono": mono,
@@ -281,11 +283,11 @@ def _ioc_terms(cost_params: PyTree, cost_fns: CostFns, demos: IOCBatch, samples:
 
 
 def ioc_loss(cost_params: PyTree, cost_fns: CostFns, demos: IOCBatch, samples: IOCBatch,
-             mono_weight: float = 100.0) -> Array:
+             mono_weight: float = 100.0, mono_margin: float = 1.0) -> Array:
     """Eq. 3 on one minibatch plus the monotonic regulariser.
 
     loss(C(demos), C(demos ++ samples), log_q(demos ++ samples))
-      + mono_weight * monotonic_regularizer(quadratic parts along the demos).
+      + mono_weight * monotonic_regularizer(quadratic parts along the demos, mono_margin).
 
     Args:
       cost_params: cost module variables; cost_fns: ``cost_net.make_cost_fns(module)``.
@@ -294,7 +296,7 @@ def ioc_loss(cost_params: PyTree, cost_fns: CostFns, demos: IOCBatch, samples: I
       scalar.
     """
     chex.assert_rank([demos.u, samples.u, demos.log_q, samples.log_q], [3, 3, 1, 1])
-    return _ioc_terms(cost_params, cost_fns, demos, samples, mono_weight)[0]
+    return _ioc_terms(cost_params, cost_fns, demos, samples, mono_weight, mono_margin)[0]
 
 
 # ----------------------------------------------------------------------------------------
@@ -466,7 +468,7 @@ def default_optimizer(learning_rate: float = 1e-3) -> optax.GradientTransformati
 def ioc_update(cost_params: PyTree, opt_state: PyTree, optimizer: optax.GradientTransformation,
                cost_fns: CostFns, demos: SampleArchive, samples: SampleArchive, key: Array,
                num_steps: int, demo_batch_size: int = 5, sample_batch_size: int = 5,
-               mono_weight: float = 100.0) -> tuple[PyTree, PyTree, dict]:
+               mono_weight: float = 100.0, mono_margin: float = 1.0) -> tuple[PyTree, PyTree, dict]:
     """``num_steps`` Adam steps on :func:`ioc_loss`, inside ``lax.scan``.
 
     Each step takes demo_batch_size demos and sample_batch_size samples, drawn with
@@ -481,6 +483,8 @@ def ioc_update(cost_params: PyTree, opt_state: PyTree, optimizer: optax.Gradient
       demos: SampleArchive of demonstrations (log_q filled, e.g. by :func:`refresh_log_q`).
       samples: SampleArchive of policy samples (log_q filled).
       key: PRNG key; num_steps, batch sizes: static ints.
+      mono_weight, mono_margin: the monotonic regulariser's weight and margin
+        (:func:`monotonic_regularizer`).
     Returns:
       (cost_params, opt_state, metrics) with metrics "loss", "nll", "mono", "demo_cost",
       "sample_cost", "ess", "demo_share" (:func:`partition_diagnostics` of the step's partition
@@ -492,7 +496,7 @@ def ioc_update(cost_params: PyTree, opt_state: PyTree, optimizer: optax.Gradient
     def step(carry, idx):
         params, opt_state = carry
         d, s = _gather(demos, idx[0]), _gather(samples, idx[1])
-        (_, metrics), grads = grad_fn(params, cost_fns, d, s, mono_weight)
+        (_, metrics), grads = grad_fn(params, cost_fns, d, s, mono_weight, mono_margin)
         updates, opt_state = optimizer.update(grads, opt_state, params)
         return (optax.apply_updates(params, updates), opt_state), metrics
 
