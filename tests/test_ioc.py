@@ -245,11 +245,11 @@ def _toy_problem():
 
 
 @jax.jit
-def _evaluate(params, d, s, mono_weight):
+def _evaluate(params, d, s, mono_weight, mono_margin=1.0):
     """ioc_loss on full batches, plus the pieces an independent assembly needs."""
     tc = jax.vmap(_FNS.trajectory_cost, in_axes=(None, 0, 0))
     cq = jax.vmap(_FNS.quadratic_parts, in_axes=(None, 0))(params, d.obs)
-    return (ioc.ioc_loss(params, _FNS, d, s, mono_weight), tc(params, d.obs, d.u),
+    return (ioc.ioc_loss(params, _FNS, d, s, mono_weight, mono_margin), tc(params, d.obs, d.u),
             tc(params, s.obs, s.u), cq)
 
 
@@ -275,10 +275,14 @@ def test_ioc_update_decreases_loss_and_ignores_invalid_entries():
     # ioc_loss equals its definition (independent NumPy assembly), mono term included
     a = -np.concatenate([dcs, scs]) - np.concatenate([dv.log_q, sv.log_q])
     nll = dcs.mean() + a.max() + np.log(np.mean(np.exp(a - a.max())))
-    mono = sum(0.5 * max(0.0, cq[i, t + 1] - cq[i, t] + 1.0) ** 2
-               for i in range(cq.shape[0]) for t in range(1, _T - 1))
-    np.testing.assert_allclose(after, nll + 100.0 * mono, rtol=1e-5)
+    def mono(margin):
+        return sum(0.5 * max(0.0, cq[i, t + 1] - cq[i, t] + margin) ** 2
+                   for i in range(cq.shape[0]) for t in range(1, _T - 1))
+    np.testing.assert_allclose(after, nll + 100.0 * mono(1.0), rtol=1e-5)
     np.testing.assert_allclose(after0, nll, rtol=1e-5)
+    # the margin reaches the loss
+    after_m = float(_evaluate(new, dv, sv, 100.0, 0.1)[0])
+    np.testing.assert_allclose(after_m, nll + 100.0 * mono(0.1), rtol=1e-5)
 
 
 def test_ioc_update_vmaps_over_seeds():
@@ -292,6 +296,11 @@ def test_ioc_update_vmaps_over_seeds():
     _, _, single = jax.jit(run)(keys[1])
     np.testing.assert_allclose(vm["loss"][1], single["loss"], rtol=1e-5)
     assert bool(jnp.all(jnp.isfinite(vm["loss"])))
+    # ioc_update hands its margin to the regulariser: a margin no step's fall can meet is
+    # always penalised, one every step meets never is
+    step = jax.jit(lambda m: one(params, opt.init(params), demos=demos, samples=samples, key=keys[0],
+                                 mono_margin=m)[2]["mono"])
+    assert bool(jnp.all(step(1e3) > 0)) and bool(jnp.all(step(-1e6) == 0))
 
 
 def test_sample_indices_never_draw_invalid():
