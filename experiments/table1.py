@@ -45,8 +45,8 @@ VARIANTS = {"s3g_uniform": ("s3g", _with_ioc(importance_weights="uniform")),
             "s3g_finetune": ("s3g", _with_ioc(train_conv=True)),
             # the reward updated in the first 20 S3G iterations only (the original's ioc_maxent_iter)
             "s3g_reward20": ("s3g", _with_ioc(update_iterations=20)),
-            # the monotonic regulariser's margin cut from the original's 1 per step: a smaller
-            # scale of the learned cost, so less unequal partition-function weights
+            # the monotonic regulariser's margin cut from the original's 1 per step (supposed to
+            # shrink the learned cost's scale; it did not, docs/results/README.md)
             "s3g_margin01": ("s3g", _with_ioc(mono_margin=0.1)),
             "s3g_margin001": ("s3g", _with_ioc(mono_margin=0.01)),
             "s3g_margin001_uniform": ("s3g", _with_ioc(mono_margin=0.01, importance_weights="uniform"))}

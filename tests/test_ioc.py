@@ -155,13 +155,16 @@ def test_loss_equals_exact_nll_closed_form_partition():
     np.testing.assert_allclose(g, exact_g, atol=0.1)
 
 
+def _mono_loop(cq, margin=1.0):
+    """The monotonic regulariser by explicit loops over demos and steps t = 1..T-2."""
+    return sum(0.5 * max(0.0, cq[d, t + 1] - cq[d, t] + margin) ** 2
+               for d in range(cq.shape[0]) for t in range(1, cq.shape[1] - 1))
+
+
 def test_monotonic_regularizer_matches_loop():
     rng = np.random.default_rng(1)
     cq = rng.normal(size=(3, 7)).astype(np.float32) * 2
-    ref = 0.0
-    for dd in range(3):
-        for t in range(1, 6):
-            ref += 0.5 * max(0.0, cq[dd, t + 1] - cq[dd, t] + 1.0) ** 2
+    ref = _mono_loop(cq)
     np.testing.assert_allclose(ioc.monotonic_regularizer(jnp.asarray(cq)), ref, rtol=1e-5)
     np.testing.assert_allclose(jax.jit(ioc.monotonic_regularizer)(cq), ref, rtol=1e-5)
     # strictly decreasing by >= 1 per step: no penalty
@@ -170,9 +173,8 @@ def test_monotonic_regularizer_matches_loop():
     np.testing.assert_allclose(vm, [ref, ref], rtol=1e-5)
     # another margin, by the same loop; a fall of >= margin per step is free
     for margin in (0.1, -0.5):
-        ref_m = sum(0.5 * max(0.0, cq[dd, t + 1] - cq[dd, t] + margin) ** 2
-                    for dd in range(3) for t in range(1, 6))
-        np.testing.assert_allclose(ioc.monotonic_regularizer(jnp.asarray(cq), margin), ref_m, rtol=1e-5)
+        np.testing.assert_allclose(ioc.monotonic_regularizer(jnp.asarray(cq), margin), _mono_loop(cq, margin),
+                                   rtol=1e-5)
     assert float(ioc.monotonic_regularizer(-0.125 * jnp.arange(7.0)[None], 0.125)) == 0.0
     assert float(ioc.monotonic_regularizer(-0.125 * jnp.arange(7.0)[None])) > 0.0
 
@@ -275,14 +277,11 @@ def test_ioc_update_decreases_loss_and_ignores_invalid_entries():
     # ioc_loss equals its definition (independent NumPy assembly), mono term included
     a = -np.concatenate([dcs, scs]) - np.concatenate([dv.log_q, sv.log_q])
     nll = dcs.mean() + a.max() + np.log(np.mean(np.exp(a - a.max())))
-    def mono(margin):
-        return sum(0.5 * max(0.0, cq[i, t + 1] - cq[i, t] + margin) ** 2
-                   for i in range(cq.shape[0]) for t in range(1, _T - 1))
-    np.testing.assert_allclose(after, nll + 100.0 * mono(1.0), rtol=1e-5)
+    np.testing.assert_allclose(after, nll + 100.0 * _mono_loop(cq), rtol=1e-5)
     np.testing.assert_allclose(after0, nll, rtol=1e-5)
     # the margin reaches the loss
     after_m = float(_evaluate(new, dv, sv, 100.0, 0.1)[0])
-    np.testing.assert_allclose(after_m, nll + 100.0 * mono(0.1), rtol=1e-5)
+    np.testing.assert_allclose(after_m, nll + 100.0 * _mono_loop(cq, 0.1), rtol=1e-5)
 
 
 def test_ioc_update_vmaps_over_seeds():

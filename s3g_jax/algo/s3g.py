@@ -58,8 +58,8 @@ class IOCConfig:
     sample_batch_size: int = 5
     learning_rate: float = 1e-3
     mono_weight: float = 100.0  # the original's monotonic regulariser (0 switches it off)
-    # the fall per step it asks of the demos' cost (the original's 1; it sets the learned cost's
-    # scale, T^2 / 2 x margin along a demo, and so how unequal the partition weights are)
+    # the fall per step it asks of the demos' cost (the original's 1; smaller margins did not
+    # make the partition weights less unequal, docs/results/README.md)
     mono_margin: float = 1.0
     hidden: Tuple[int, ...] = (42, 42)
     feature_dim: int = 42

@@ -262,7 +262,7 @@ class IOCBatch(NamedTuple):
 
 
 def _ioc_terms(cost_params: PyTree, cost_fns: CostFns, demos: IOCBatch, samples: IOCBatch,
-               mono_weight: float, mono_margin: float = 1.0):
+               mono_weight: float, mono_margin: float):
     # One network pass over demos and samples together gives every trajectory's cost and the
     # demos' quadratic parts for the regulariser (cost_net.CostFns.trajectory_parts): fewer,
     # larger operations than a pass per set.
