@@ -74,7 +74,6 @@ from benchmarks import common
 from benchmarks import numpy_reference as npref
 from s3g_jax import envs, rollout
 from s3g_jax.algo import mdgps
-from s3g_jax.control import dynamics as dyn_lib
 from s3g_jax.control import lqg, quadratize
 from s3g_jax.policy import networks
 from s3g_jax.reward import cost_net, ioc
@@ -143,17 +142,21 @@ def np_policy_mean(policy: networks.PolicyParams, obs: np.ndarray) -> np.ndarray
 
 
 def build_inputs(case: Case, key, sample_backend: str, em_early_stop: Optional[bool] = None,
-                 em_standardize: bool = False, em_conditions: Optional[str] = None) -> Dict[str, Any]:
+                 em_standardize: bool = False, em_conditions: Optional[str] = None,
+                 em_all_dims: bool = False) -> Dict[str, Any]:
     """Trajectories, a full-buffer prior, the cost model, a distilled network: the steady-state inputs.
     em_early_stop: None keeps the task config's ``dyn_em_early_stop``, True / False set it;
     em_standardize: switch that EM option on (``MDGPSConfig.dyn_em_standardize``);
-    em_conditions: None keeps the config's ``dyn_em_conditions``, else sets it."""
+    em_conditions: None keeps the config's ``dyn_em_conditions``, else sets it;
+    em_all_dims: the mixture over every dimension, the task's fixed ones included
+    (``MDGPSConfig.dyn_drop_fixed_dims`` off)."""
     task = envs.make(case.task)
     cfg = dataclasses.replace(case.cfg, num_samples=case.N, backend=sample_backend,
                               dyn_em_early_stop=(case.cfg.dyn_em_early_stop if em_early_stop is None
                                                  else em_early_stop),
                               dyn_em_standardize=case.cfg.dyn_em_standardize or em_standardize,
-                              dyn_em_conditions=em_conditions or case.cfg.dyn_em_conditions)
+                              dyn_em_conditions=em_conditions or case.cfg.dyn_em_conditions,
+                              dyn_drop_fixed_dims=case.cfg.dyn_drop_fixed_dims and not em_all_dims)
     algo = mdgps.MDGPS(task, case.params, cfg)
     state = algo.init(key)
     cap = cfg.dyn_max_samples
@@ -179,7 +182,8 @@ def build_inputs(case: Case, key, sample_backend: str, em_early_stop: Optional[b
 # ---------------------------------------------------------------------- one case
 def run_case(case: Case, args, log) -> Dict[str, Any]:
     key = jax.random.PRNGKey(0)
-    inp = build_inputs(case, key, args.sample_backend, args.em_early_stop, args.em_standardize, args.em_conditions)
+    inp = build_inputs(case, key, args.sample_backend, args.em_early_stop, args.em_standardize, args.em_conditions,
+                       args.em_all_dims)
     task, cfg, algo, new = inp["task"], inp["cfg"], inp["algo"], inp["new"]
     K, cap, M, N, T = inp["K"], inp["cap"], case.M, case.N, task.T
     rows: List[Dict[str, Any]] = []
@@ -229,12 +233,14 @@ def run_case(case: Case, args, log) -> Dict[str, Any]:
             pts = np.concatenate([q.X, new_np_x[m]])[-cap:], np.concatenate([q.U, new_np_u[m]])[-cap:]
             P = np.concatenate([pts[0][:, :-1], pts[1][:, :-1], pts[0][:, 1:]], axis=2).reshape(-1, q.X.shape[2] * 2 + q.U.shape[2])
             em_iters_np.append(len(npref.gmm_update(P, q.gmm, cfg.dyn_em_iters)[1]))
-    add("gmm", jt, nt, clusters=K, buffer=cap, points=cap * (T - 1),
+    d_all = 2 * task.dX + task.dU
+    add("gmm", jt, nt, clusters=K, buffer=cap, points=cap * (T - 1), dims=d_all - 2 * len(algo.fixed_dims),
+        dims_all=d_all,
         em_iters_jax=(f"<= {cfg.dyn_em_iters}" if cfg.dyn_em_early_stop else cfg.dyn_em_iters),
         em_iters_numpy=em_iters_np)
 
     # -- dynamics fit
-    dyn_fn = jax.jit(jax.vmap(lambda x, u, p: dyn_lib.fit(x, u, p, cfg.dyn_regularization)))
+    dyn_fn = jax.jit(algo.fit_dynamics)
     jt = tj(dyn_fn, new.x, new.u, prior1)
     dynamics = jt["out"]
     nt = None
@@ -324,7 +330,7 @@ def run_case(case: Case, args, log) -> Dict[str, Any]:
 
     def fused(prior, keys, x, u, obs, pol, var, ref_init, quad_, bound_, eta_):
         pr = algo.update_priors(prior, keys, x, u)
-        dyn = jax.vmap(lambda xx, uu, p: dyn_lib.fit(xx, uu, p, cfg.dyn_regularization))(x, u, pr)
+        dyn = algo.fit_dynamics(x, u, pr)
         ref = algo.linearize(pol, var, Trajectories(x, u, obs, None)) if algo.uses_net else ref_init
         return jax.vmap(lambda d, q, r, b, e: lqg.solve_with_info(d, q, r, b, e, cfg.entropy_weight, cfg.min_eta,
                                                                   cfg.max_eta))(dyn, quad_, ref, bound_, eta_)
@@ -421,7 +427,10 @@ def markdown(doc: Dict[str, Any]) -> str:
         elif r["function"] == "distill":
             extra = f"{r['steps']} steps"
         elif r["function"] == "gmm":
-            extra = f"K={r['clusters']}, {r['points']} points; EM iters JAX {r['em_iters_jax']}"
+            dims = ""  # the mixture's dimension (files from before it was recorded have none)
+            if r.get("dims") is not None:
+                dims = f" of D={r['dims']}" + ("" if r["dims"] == r["dims_all"] else f" (NumPy: {r['dims_all']})")
+            extra = f"K={r['clusters']}, {r['points']} points{dims}; EM iters JAX {r['em_iters_jax']}"
             if r.get("em_iters_numpy"):
                 extra += f", NumPy {'/'.join(str(i) for i in r['em_iters_numpy'])}"
         elif r["function"] == "cstep" and r.get("jax_info"):
@@ -469,6 +478,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="GMM EM with exactly dyn_em_iters iterations on every task")
     ap.add_argument("--em-standardize", action="store_true",
                     help="GMM EM on standardised points (MDGPSConfig.dyn_em_standardize)")
+    ap.add_argument("--em-all-dims", action="store_true",
+                    help="the GMM prior over every dimension, the task's fixed ones included "
+                         "(MDGPSConfig.dyn_drop_fixed_dims off: the mixture as before it)")
     ap.add_argument("--em-conditions", choices=mdgps.EM_CONDITIONS,
                     help="how the conditions' EM fits run (MDGPSConfig.dyn_em_conditions; default: each task config's)")
     ap.add_argument("--sample-backend", default="native", choices=rollout.BACKENDS,

@@ -58,7 +58,6 @@ from s3g_jax import envs, rollout
 from s3g_jax.algo import mdgps
 from s3g_jax.algo import methods
 from s3g_jax.algo import s3g as s3g_lib
-from s3g_jax.control import dynamics as dyn_lib
 from s3g_jax.control import lqg
 from s3g_jax.reward import ioc
 
@@ -114,7 +113,7 @@ def mdgps_stages(algo: mdgps.MDGPS, pstate: mdgps.MDGPSState, cost_params, prev_
     keys = jax.random.split(jax.random.PRNGKey(7), M)
     prior = rec("gmm", stage(algo.update_priors,
                              pstate.dyn_prior, keys, traj.x, traj.u, repeats=repeats))
-    dynamics = rec("dynamics", stage(jax.vmap(lambda x, u, p: dyn_lib.fit(x, u, p, c.dyn_regularization)),
+    dynamics = rec("dynamics", stage(algo.fit_dynamics,
                                      traj.x, traj.u, prior, repeats=repeats))
 
     def cost_model(traj, cp, pcp):

@@ -6,6 +6,7 @@ import pathlib
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from s3g_jax.control import dynamics, gmm
 
@@ -221,3 +222,114 @@ def test_jit_and_vmap_equal_unbatched_and_no_nan_over_seeds():
         out = single(keys[i], xs[i], us[i])
         for a, b in zip(jax.tree.leaves(out), jax.tree.leaves(batched)):
             np.testing.assert_allclose(a, b[i], rtol=1e-3, atol=1e-4)
+
+
+# ---------------------------------------------------------------------- fixed state dimensions
+FREE, FIXED_VALUES = 3, (0.7, 0.0)  # the test system's free state dims and its two fixed dims' values
+
+
+def _with_fixed(x):
+    """x [N, T, FREE] -> [N, T, FREE + 2] with the fixed dims at state indices 1 and 4 (interleaved)."""
+    n, t, _ = x.shape
+    out = np.empty((n, t, FREE + 2))
+    out[..., [0, 2, 3]] = x
+    out[..., 1], out[..., 4] = FIXED_VALUES
+    return out
+
+
+FIXED = (1, 4)
+
+
+def test_fixed_point_dims_and_errors():
+    keep = dynamics.fixed_point_dims(5, 2, FIXED)
+    # points [x_t (5), u_t (2), x_t+1 (5)]: x_t's 1 and 4, x_t+1's 8 and 11 left out
+    np.testing.assert_array_equal(keep, [0, 2, 3, 5, 6, 7, 9, 10])
+    assert dynamics.fixed_point_dims(5, 2, ()) is None
+    for bad in ((5,), (-1,), tuple(range(5))):
+        with pytest.raises(ValueError, match="fixed_dims"):
+            dynamics.fixed_point_dims(5, 2, bad)
+    rng = np.random.default_rng(11)
+    F, f = random_system(rng)
+    x, u = simulate(rng, F, f, 8)
+    prior = dynamics.update_prior(None, jax.random.PRNGKey(0), j(_with_fixed(x)), j(u), K, ITERS, 8,
+                                  fixed_dims=FIXED)
+    with pytest.raises(ValueError, match="give fit the fixed_dims"):
+        dynamics.fit(j(_with_fixed(x)), j(u), prior)
+
+
+def test_em_without_fixed_dims_matches_float64_em_over_all():
+    """EM on the free dimensions (float32, const_dims for the log-likelihood) against the float64
+    NumPy EM over all dimensions, fixed ones included: the same mixture on the free block, the
+    fixed block at (value, EM_RIDGE, no covariance), the same log-likelihoods. Float32 EM over all
+    dimensions is farther off: a constant dimension's variance there is rounding jitter."""
+    rng = np.random.default_rng(12)
+    F, f = random_system(rng)
+    x, u = simulate(rng, F, f, 20)
+    xf = _with_fixed(x)
+    pts = np.asarray(dynamics.transition_points(xf, u)).reshape(-1, 2 * (FREE + 2) + dU).astype(np.float64)
+    keep = dynamics.fixed_point_dims(FREE + 2, dU, FIXED)
+    drop = np.setdiff1d(np.arange(pts.shape[1]), keep)
+    assignment = rng.integers(0, K, size=pts.shape[0])
+    g0_red = gmm.init_from_assignment(jnp.asarray(pts[:, keep], jnp.float32), jnp.asarray(assignment), K)
+    # the same start over all dimensions, as a float64 init makes it: the fixed block (value, 2e-6 I)
+    mu0 = np.broadcast_to(pts[0], (K, pts.shape[1])).copy()
+    mu0[:, keep] = np.asarray(g0_red.mu, np.float64)
+    sigma0 = np.broadcast_to(gmm.INIT_RIDGE * np.eye(pts.shape[1]), (K,) + (pts.shape[1],) * 2).copy()
+    sigma0[:, keep[:, None], keep[None, :]] = np.asarray(g0_red.sigma, np.float64)
+    iters = 8
+    ref, hist_ref = npref.gmm_update(pts, dict(mu=mu0, sigma=sigma0, logmass=np.asarray(g0_red.logmass, np.float64),
+                                               N=len(pts)), iters, early_stop=False)
+    red, hist = jax.jit(gmm.fit, static_argnums=(2, 4, 5, 6))(jnp.asarray(pts[:, keep], jnp.float32), g0_red,
+                                                            iters, None, False, False, len(drop),
+                                                            gmm.INIT_RIDGE)
+    np.testing.assert_allclose(hist, hist_ref, rtol=1e-4)
+    err = lambda mu, logmass: max(np.abs(np.asarray(mu) - ref["mu"][:, keep]).max(),
+                                  np.abs(np.asarray(logmass) - ref["logmass"]).max())
+    assert err(red.mu, red.logmass) < 5e-3  # 8 float32 EM iterations against float64
+    np.testing.assert_allclose(red.sigma, ref["sigma"][:, keep][:, :, keep], rtol=5e-3, atol=5e-3)
+    # the float64 full EM's fixed block is what prior_moments puts back
+    np.testing.assert_allclose(ref["mu"][:, drop], np.broadcast_to(pts[0, drop], (K, len(drop))), atol=1e-12)
+    np.testing.assert_allclose(ref["sigma"][:, drop][:, :, drop],
+                               np.broadcast_to(gmm.EM_RIDGE * np.eye(len(drop)), (K, len(drop), len(drop))),
+                               rtol=1e-6, atol=1e-18)
+    np.testing.assert_allclose(ref["sigma"][:, drop][:, :, keep], 0.0, atol=1e-12)
+    # float32 over all dimensions: the constant dimensions' variance is the rounding jitter
+    full32, _ = jax.jit(gmm.fit, static_argnums=2)(jnp.asarray(pts, jnp.float32), g0_red._replace(
+        mu=jnp.asarray(mu0, jnp.float32), sigma=jnp.asarray(sigma0, jnp.float32)), iters)
+    var32 = np.asarray(full32.sigma)[:, drop, drop]
+    assert np.all(var32 > 2 * gmm.EM_RIDGE)
+    assert err(full32.mu[:, keep], full32.logmass) > 20 * err(red.mu, red.logmass)  # here 1.2 against 2e-3
+
+
+def test_fit_with_fixed_dims_matches_numpy_full_prior():
+    """dynamics.fit with a prior fitted without the fixed dims equals the NumPy fit whose prior is
+    the same mixture over all dimensions, the fixed block as exact EM makes it."""
+    rng = np.random.default_rng(13)
+    F, f = random_system(rng)
+    xp, up = simulate(rng, F, f, 40)
+    xp = _with_fixed(xp)
+    prior = dynamics.update_prior(None, jax.random.PRNGKey(2), j(xp), j(up), K, ITERS, 40, fixed_dims=FIXED)
+    x, u = simulate(rng, F, f, 3, x0_std=0.5)
+    x = _with_fixed(x + 0.1)
+    fit = jax.jit(lambda a, b, p: dynamics.fit(a, b, p, fixed_dims=FIXED))(j(x), j(u), prior)
+    d = 2 * (FREE + 2) + dU
+    keep = dynamics.fixed_point_dims(FREE + 2, dU, FIXED)
+    drop = np.setdiff1d(np.arange(d), keep)
+    mu = np.zeros((K, d))
+    mu[:, keep] = np.asarray(prior.gmm.mu, np.float64)
+    mu[:, drop] = np.concatenate([FIXED_VALUES, FIXED_VALUES])
+    sigma = np.broadcast_to(gmm.EM_RIDGE * np.eye(d), (K, d, d)).copy()
+    sigma[:, keep[:, None], keep[None, :]] = np.asarray(prior.gmm.sigma, np.float64)
+    prior_np = npref.DynamicsPriorGMM()
+    prior_np.X, prior_np.U = np.asarray(prior.buffer_x, np.float64), np.asarray(prior.buffer_u, np.float64)
+    prior_np.gmm = dict(mu=mu, sigma=sigma, logmass=np.asarray(prior.gmm.logmass, np.float64),
+                        N=float(prior.n_init))
+    F_r, f_r, cov_r, x0m_r, x0c_r = npref.fit_dynamics(x, u, prior_np, 1e-6)
+    np.testing.assert_allclose(fit.F[:-1], F_r[:-1], rtol=2e-3, atol=2e-4)
+    np.testing.assert_allclose(fit.f[:-1], f_r[:-1], rtol=2e-3, atol=2e-4)
+    np.testing.assert_allclose(fit.cov[:-1], cov_r[:-1], rtol=2e-3, atol=1e-5)
+    # under vmap over conditions the same as one by one
+    both = jax.jit(jax.vmap(lambda a, b, p: dynamics.fit(a, b, p, fixed_dims=FIXED), in_axes=(0, 0, None)))(
+        j(np.stack([x, x[::-1]])), j(np.stack([u, u[::-1]])), prior)
+    for a, b in zip(jax.tree.leaves(fit), jax.tree.leaves(both)):
+        np.testing.assert_allclose(b[0], a, rtol=1e-5, atol=1e-6)

@@ -125,3 +125,34 @@ def test_vmap_equals_loop():
         for _ in range(3):
             s = step(p, s, u)
         np.testing.assert_allclose(np.asarray(task.state_vector(s)), batched[-1, i], rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.parametrize("name", ["obstacle", "reacher_mass", "reacher_vision", "cheetah_jump"])
+def test_fixed_dims_stay_constant(name):
+    """Task.fixed_dims (a fact the dynamics prior relies on): those state dimensions keep their
+    reset value under random actions in every MDP of the test sweep (native MuJoCo, float64
+    physics); every other dimension moves in some MDP."""
+    from s3g_jax.envs.native import native_reset, native_step
+
+    task = envs.make(name)
+    params = task.test_sweep()
+    m = params[next(iter(params))].shape[0]
+    controls = jnp.asarray(np.random.default_rng(0).uniform(-1.0, 1.0, (30, m, task.dU)), jnp.float32)
+
+    @jax.jit
+    def run(params, controls):
+        q, v, s = native_reset(task, params, nthread=2)
+        x0 = jax.vmap(task.features)(q, v, s)
+
+        def body(c, u):
+            q, v, s = native_step(task, params, c[0], c[1], u, nthread=2)
+            return (q, v), jax.vmap(task.features)(q, v, s)
+
+        return x0, jax.lax.scan(body, (q, v), controls)[1]
+
+    x0, xs = (np.asarray(a) for a in run(params, controls))  # [M, dX], [30, M, dX]
+    fixed = list(task.fixed_dims)
+    np.testing.assert_array_equal(xs[:, :, fixed], np.broadcast_to(x0[:, fixed], xs[:, :, fixed].shape))
+    free = [i for i in range(task.dX) if i not in fixed]
+    moved = np.max(np.abs(xs[:, :, free] - x0[None, :, free]), axis=(0, 1))
+    assert np.all(moved > 1e-6), f"{name}: dims {np.asarray(free)[moved <= 1e-6]} never move: declare them fixed"

@@ -331,7 +331,9 @@ def test_vision_iteration_runs_and_shares_the_conv():
 def test_em_conditions_map_equals_vmap(rl):
     """update_priors with the conditions one after the other (lax.map, each EM stopping on its own)
     gives the batched EM's priors: a warm start from a trained run's priors (early stop, the
-    conditions stopping at different iterations) and a fresh one (prior None), under jit."""
+    conditions stopping at different iterations) and a fresh one (prior None), under jit. In
+    float64: in float32 a stop test decided by a relative log-likelihood change at the rounding
+    level (here -2e-7) can go either way between the two programs' sums, one EM iteration apart."""
     algo, states, _ = rl
     assert algo.config.dyn_em_early_stop
     st = states[-1]
@@ -339,21 +341,29 @@ def test_em_conditions_map_equals_vmap(rl):
     x = x + 0.01 * jax.random.normal(jax.random.PRNGKey(3), x.shape)  # new samples near the buffered ones
     keys = jax.random.split(jax.random.PRNGKey(4), algo.M)
     by = {}
-    for mode in ("vmap", "map"):
-        a = mdgps.MDGPS(algo.task, algo.params, dataclasses.replace(algo.config, dyn_em_conditions=mode))
-        warm = jax.jit(a.update_priors)(st.dyn_prior, keys, x, u)
-        fresh = jax.jit(lambda k, xx, uu: a.update_priors(None, k, xx, uu))(keys, x, u)
-        by[mode] = (warm, fresh)
+    with jax.enable_x64(True):
+        f64 = lambda t: jax.tree.map(lambda a: jnp.asarray(a, jnp.float64)
+                                     if jnp.issubdtype(a.dtype, jnp.floating) else a, t)
+        prior64, x64, u64 = f64(st.dyn_prior), f64(x), f64(u)
+        for mode in ("vmap", "map"):
+            a = mdgps.MDGPS(algo.task, algo.params, dataclasses.replace(algo.config, dyn_em_conditions=mode))
+            warm = jax.jit(a.update_priors)(prior64, keys, x64, u64)
+            fresh = jax.jit(lambda k, xx, uu: a.update_priors(None, k, xx, uu))(keys, x64, u64)
+            by[mode] = (warm, fresh)
+    assert jax.tree.leaves(by["map"])[0].dtype == jnp.float64
     for got, want in zip(jax.tree.leaves(by["map"]), jax.tree.leaves(by["vmap"])):
-        np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-12, atol=1e-12)
     # the warm EM of this state really stops at different iterations in different conditions,
     # which is what map saves
     pts = jax.vmap(lambda bx, bu, nx, nu: dynamics.transition_points(
         jnp.concatenate([bx, nx])[-bx.shape[0]:], jnp.concatenate([bu, nu])[-bu.shape[0]:]))(
         st.dyn_prior.buffer_x, st.dyn_prior.buffer_u, x, u)
     pts = pts.reshape(algo.M, -1, pts.shape[-1])
-    hist = jax.vmap(lambda p, g: gmm.fit(p, g, RL_CFG.dyn_em_iters, early_stop=True)[1])(
-        pts, st.dyn_prior.gmm)
+    keep = dynamics.fixed_point_dims(algo.task.dX, algo.task.dU, algo.fixed_dims)
+    if keep is not None:  # the mixture leaves the task's fixed dimensions out
+        pts = pts[..., keep]
+    hist = jax.vmap(lambda p, g: gmm.fit(p, g, RL_CFG.dyn_em_iters, early_stop=True,
+                                         const_dims=2 * len(algo.fixed_dims))[1])(pts, st.dyn_prior.gmm)
     ran = [int(np.sum(np.diff(np.asarray(h)) != 0)) + 1 for h in hist]
     assert len(set(ran)) > 1, ran
 

@@ -101,6 +101,10 @@ class MDGPSConfig:
     # EM up to float32 rounding), "auto" (map with early stop on a CPU, else vmap)
     dyn_em_conditions: str = "vmap"
     dyn_regularization: float = 1e-6
+    # the GMM prior's mixture leaves out the task's fixed state dimensions (Task.fixed_dims) and
+    # the fit puts back what exact EM gives them (dynamics module docstring; docs/fidelity.md);
+    # False: EM over all dimensions, as every result before this option was run
+    dyn_drop_fixed_dims: bool = True
     # network policy and S-step (reference 4.9)
     hidden: Tuple[int, ...] = (40, 40)
     policy_iterations: int = 1000
@@ -238,6 +242,7 @@ class MDGPS:
         c = self.config
         self.num_clusters = dyn_lib.default_num_clusters(c.dyn_max_samples, task.T, c.dyn_min_samples_per_cluster,
                                                          c.dyn_max_clusters)
+        self.fixed_dims = tuple(task.fixed_dims) if c.dyn_drop_fixed_dims else ()
         self.uses_net = c.mode == "mdgps"
         if self.uses_net:
             if task.image_shape is not None:
@@ -258,7 +263,8 @@ class MDGPS:
         x: [N, T, dX]; u: [N, T, dU]; fresh: as in ``dynamics.update_prior``."""
         c = self.config
         return dyn_lib.update_prior(prior, key, x, u, self.num_clusters, c.dyn_em_iters, c.dyn_max_samples,
-                                    fresh=fresh, early_stop=c.dyn_em_early_stop, standardize=c.dyn_em_standardize)
+                                    fresh=fresh, early_stop=c.dyn_em_early_stop, standardize=c.dyn_em_standardize,
+                                    fixed_dims=self.fixed_dims)
 
     def update_priors(self, prior, keys: Array, x: Array, u: Array, fresh=None) -> dyn_lib.DynamicsPrior:
         """``update_prior`` for every condition: prior with a leading M axis (or None); keys: [M, 2];
@@ -275,6 +281,13 @@ class MDGPS:
         if mode == "vmap":
             return jax.vmap(one)(prior, keys, x, u)
         return jax.lax.map(lambda a: one(*a), (prior, keys, x, u))  # a None prior maps to None
+
+    def fit_dynamics(self, x: Array, u: Array, prior: dyn_lib.DynamicsPrior) -> LinearDynamics:
+        """``dynamics.fit`` of every condition with this config's settings: x: [M, N, T, dX];
+        u: [M, N, T, dU]; prior with a leading M axis (``update_priors``). Returns M dynamics."""
+        c = self.config
+        return jax.vmap(lambda xm, um, p: dyn_lib.fit(xm, um, p, c.dyn_regularization,
+                                                      fixed_dims=self.fixed_dims))(x, u, prior)
 
     def initial_state_vectors(self) -> Array:
         """x_0 of every condition, [M, dX]."""
@@ -486,7 +499,7 @@ class MDGPS:
         # (one code path with a traced "fresh" flag, not lax.cond: under vmap over seeds the flag is
         # batched and a cond would run both EM fits)
         dyn_prior = self.update_priors(state.dyn_prior, prior_keys, traj.x, traj.u, fresh=first)
-        dynamics = jax.vmap(lambda x, u, p: dyn_lib.fit(x, u, p, c.dyn_regularization))(traj.x, traj.u, dyn_prior)
+        dynamics = self.fit_dynamics(traj.x, traj.u, dyn_prior)
 
         # 4. cost model; the previous cost on the current samples for the step-size rule
         context = self.context(traj, policy)

@@ -21,6 +21,16 @@ Reference 4.7. Per condition one ``DynamicsPrior`` is carried across iterations:
    as the original).
 
 Shapes: N samples, T steps, dX, dU; D = 2 dX + dU. Leading condition axes come from ``vmap``.
+
+Fixed state dimensions (``fixed_dims``, static): state dimensions that no action changes within one
+condition (a target's position, the height of a planar body: ``Task.fixed_dims``). Their entries of
+x_t and x_{t+1} are the same for every point, so the mixture is fitted without them
+(``fixed_point_dims``: D' = D - 2 len(fixed_dims) dimensions; the EM cost falls about as D'^2 / D^2)
+and ``fit`` puts back what EM over all D dimensions gives them in exact arithmetic: the points' value
+as mean, the variance EM_RIDGE, no covariance with the other dimensions. That is the float64 EM's
+result, and it is not float32's over all D: there the covariances' rounding jitter, proportional to
+each cluster's trace, is the variance of a constant dimension, and its log enters every point's
+responsibilities (docs/fidelity.md, "fixed state dimensions in the dynamics prior").
 """
 
 from __future__ import annotations
@@ -30,6 +40,7 @@ from typing import NamedTuple, Optional
 import chex
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from s3g_jax import linalg
 from s3g_jax.control import gmm as gmm_lib
@@ -66,6 +77,24 @@ def default_num_clusters(num_trajectories: int, T: int, min_samples_per_cluster:
     return max(2, min(max_clusters, (num_trajectories * (T - 1)) // min_samples_per_cluster))
 
 
+def fixed_point_dims(dx: int, du: int, fixed_dims=()) -> Optional[np.ndarray]:
+    """Indices of the transition points' dimensions the mixture is fitted on, or None for all.
+
+    dx, du: state and action sizes; fixed_dims: state indices (a static sequence) that are constant
+    within a condition. Returns the indices [D'] into [x_t, u_t, x_{t+1}] (D = 2 dx + du) of every
+    dimension but those, x_t's and x_{t+1}'s, sorted; None if ``fixed_dims`` is empty.
+    """
+    fixed = sorted({int(i) for i in fixed_dims})
+    if not fixed:
+        return None
+    if fixed[0] < 0 or fixed[-1] >= dx:
+        raise ValueError(f"fixed_dims {tuple(fixed_dims)}: every index must be a state dimension in [0, {dx})")
+    if len(fixed) == dx:
+        raise ValueError(f"fixed_dims {tuple(fixed_dims)}: names every state dimension; leave some free")
+    drop = set(fixed) | {dx + du + i for i in fixed}
+    return np.array([i for i in range(2 * dx + du) if i not in drop], np.int32)
+
+
 def transition_points(x: Array, u: Array) -> Array:
     """Points [x_t, u_t, x_{t+1}] for t = 0..T-2. x: [N, T, dX]; u: [N, T, dU] -> [N, T-1, 2 dX + dU]."""
     chex.assert_rank([x, u], 3)
@@ -75,7 +104,7 @@ def transition_points(x: Array, u: Array) -> Array:
 @linalg.full_precision
 def update_prior(prior: Optional[DynamicsPrior], key: Array, x: Array, u: Array, num_clusters: int,
                  num_iters: int, capacity: int = DEFAULT_CAPACITY, fresh: Optional[Array] = None,
-                 early_stop: bool = False, standardize: bool = False) -> DynamicsPrior:
+                 early_stop: bool = False, standardize: bool = False, fixed_dims=()) -> DynamicsPrior:
     """Add this iteration's trajectories to the prior and refit its mixture by EM.
 
     prior: the previous ``DynamicsPrior`` or None (first iteration); key: PRNG key (used only for a fresh
@@ -91,11 +120,14 @@ def update_prior(prior: Optional[DynamicsPrior], key: Array, x: Array, u: Array,
     early_stop: static bool; EM ends by the reference's rule, after at most ``num_iters`` iterations
     (``gmm.fit``), instead of running exactly ``num_iters``. standardize: static bool; EM on the
     points standardised per dimension (``gmm.fit``: the same EM, float32 rounding that follows
-    float64 on dimensions of very different scales).
+    float64 on dimensions of very different scales). fixed_dims: static sequence of state indices
+    constant within the condition; the mixture is fitted on the other dimensions (module docstring),
+    and the same ``fixed_dims`` must then be given to ``fit``.
     """
     chex.assert_rank([x, u], 3)
     chex.assert_equal_shape_prefix([x, u], 2)
     n, t_len, _ = x.shape
+    keep = fixed_point_dims(x.shape[-1], u.shape[-1], fixed_dims)
     dtype = x.dtype
     k = int(num_clusters)
     if prior is None:
@@ -115,18 +147,26 @@ def update_prior(prior: Optional[DynamicsPrior], key: Array, x: Array, u: Array,
     buf_w = jnp.concatenate([buf_w, jnp.ones((n,), dtype)], axis=0)[-b:]
 
     points = transition_points(buf_x, buf_u).reshape(b * (t_len - 1), -1)
+    const_dims = 0
+    if keep is not None:
+        const_dims = points.shape[-1] - keep.shape[0]
+        points = points[:, keep]
     point_w = jnp.repeat(buf_w, t_len - 1)
+    # the fixed dimensions' variance in the starting mixture (for its log-likelihood, gmm.fit)
+    const_var0 = gmm_lib.INIT_RIDGE
     if prior is None or prior.gmm.mu.shape[0] != k:
         gmm0 = gmm_lib.init(key, points, k, point_w)
         n_init = jnp.sum(point_w)
     else:
         gmm0 = prior.gmm
         n_init = jnp.asarray(prior.n_init, dtype)
+        const_var0 = gmm_lib.EM_RIDGE
         if fresh is not None:  # a cond: an unbatched call initialises only when fresh
             gmm0 = jax.lax.cond(fresh, lambda: gmm_lib.init(key, points, k, point_w), lambda: prior.gmm)
             n_init = jnp.where(fresh, jnp.sum(point_w), n_init)
+            const_var0 = jnp.where(fresh, gmm_lib.INIT_RIDGE, gmm_lib.EM_RIDGE)
     mixture, _ = gmm_lib.fit(points, gmm0, num_iters, point_w, early_stop=early_stop,
-                              standardize=standardize)
+                              standardize=standardize, const_dims=const_dims, const_var0=const_var0)
 
     total = jnp.maximum(jnp.sum(buf_w), 1.0)
     x0 = buf_x[:, 0]
@@ -221,14 +261,44 @@ def posterior(points: Array, mu0: Optional[Array] = None, phi: Optional[Array] =
 
 
 @linalg.full_precision
+def prior_moments(prior: DynamicsPrior, points: Array, strength: float = 1.0,
+                  fixed_dims=()) -> tuple[Array, Array, Array, Array]:
+    """The NIW prior (mu0 [D], Phi [D, D], m, n0) of the prior's mixture for query points [N, D].
+
+    With ``fixed_dims`` (those ``update_prior`` was given) the mixture covers the other dimensions
+    only; the fixed ones get what EM over all D dimensions gives them in exact arithmetic: mu0 = the
+    query points' mean there (the constant), Phi = m EM_RIDGE on the diagonal, no cross terms; n0
+    is the default of the full dimension D, (N_init - 2 - D) / N_init (reference 4.7 step 3).
+    """
+    chex.assert_rank(points, 2)
+    d = points.shape[1]
+    dx = prior.x0_mean.shape[-1]
+    keep = fixed_point_dims(dx, d - 2 * dx, fixed_dims)
+    want = d if keep is None else keep.shape[0]
+    if prior.gmm.mu.shape[-1] != want:
+        raise ValueError(f"the dynamics prior's mixture has dimension {prior.gmm.mu.shape[-1]}, but fixed_dims "
+                         f"{tuple(fixed_dims)} leave {want} of the points' {d}: give fit the fixed_dims that "
+                         "update_prior was given")
+    if keep is None:
+        return gmm_lib.inference(prior.gmm, points, prior.n_init, strength)
+    n_init = jnp.asarray(prior.n_init, points.dtype)
+    mu0_k, phi_k, m, n0 = gmm_lib.inference(prior.gmm, points[:, keep], n_init, strength,
+                                            n0=(n_init - 2.0 - d) / n_init)
+    mu0 = jnp.mean(points, axis=0).at[keep].set(mu0_k)
+    phi = (m * gmm_lib.EM_RIDGE) * jnp.eye(d, dtype=points.dtype)
+    phi = phi.at[keep[:, None], keep[None, :]].set(phi_k)
+    return mu0, phi, m, n0
+
+
 def fit(x: Array, u: Array, prior: Optional[DynamicsPrior] = None, regularization: float = 1e-6,
-        strength: float = 1.0, initial_state_var: float = 1e-6) -> LinearDynamics:
+        strength: float = 1.0, initial_state_var: float = 1e-6, fixed_dims=()) -> LinearDynamics:
     """Fit time-varying linear-Gaussian dynamics to N trajectories of one condition.
 
     x: [N, T, dX]; u: [N, T, dU]; prior: a ``DynamicsPrior`` (updated with these samples first, as the
     original does) or None for ridge regression; regularization: diagonal ridge on the (x, u) block of
     the joint covariance; strength: multiplier of the prior's m and n0 (and of m0 = n0 = dX for x_0);
-    initial_state_var: floor of the per-dimension variance of x_0.
+    initial_state_var: floor of the per-dimension variance of x_0; fixed_dims: the static state
+    indices the prior's mixture leaves out (as given to ``update_prior``; ``prior_moments``).
     Returns ``LinearDynamics`` with F [T, dX, dX+dU], f [T, dX], cov [T, dX, dX] (last step F = f = 0),
     x0_mean [dX], x0_cov [dX, dX].
     """
@@ -247,7 +317,7 @@ def fit(x: Array, u: Array, prior: Optional[DynamicsPrior] = None, regularizatio
         if prior is None:
             mu, sigma = posterior(p)
         else:
-            mu0, phi, m, n0 = gmm_lib.inference(prior.gmm, p, prior.n_init, strength)
+            mu0, phi, m, n0 = prior_moments(prior, p, strength, fixed_dims)
             mu, sigma = posterior(p, mu0, phi, m, n0)
         sigma = sigma + jnp.diag(ridge)
         return condition(mu, sigma, dxu)

@@ -220,7 +220,7 @@ def _standardizer(points: Array, w: Array) -> tuple[Array, Array]:
 @linalg.full_precision
 def fit(points: Array, gmm_init: GMM, num_iters: int,
         weights: Optional[Array] = None, early_stop: bool = False,
-        standardize: bool = False) -> tuple[GMM, Array]:
+        standardize: bool = False, const_dims: int = 0, const_var0=EM_RIDGE) -> tuple[GMM, Array]:
     """EM warm-started from ``gmm_init``: a fixed number of iterations, or at most that many.
 
     points: [P, D]; gmm_init: K clusters of dimension D; num_iters: static int; weights: [P] or None;
@@ -243,6 +243,16 @@ def fit(points: Array, gmm_init: GMM, num_iters: int,
     stalled at a log-likelihood of about -4e3 where float64 reaches 7.6e4; standardised, 4.7e4
     (on the mass reacher's, 7.6e4 raw and 8.0e4 standardised against 8.1e4). Off by default: the
     training runs and their results were made with the raw-point EM (docs/fidelity.md).
+
+    ``const_dims``: static int, the number of further dimensions, left out of ``points``, on which
+    every point has the same value (``dynamics.fixed_point_dims``). In exact arithmetic EM gives
+    every cluster that value as its mean there, the variance EM_RIDGE and no covariance with the
+    other dimensions, so those dimensions leave the responsibilities alone and add
+    -0.5 log(2 pi EM_RIDGE) per dimension and unit weight to the log-likelihood; that term is
+    added here, so the log-likelihoods, and the early-stopping test on them, are those of the
+    full EM. ``const_var0`` (a scalar, may be traced) is those dimensions' variance in
+    ``gmm_init`` itself, whose log-likelihood is the first: EM_RIDGE after an M-step (a warm
+    start), INIT_RIDGE for a fresh ``init``.
     """
     chex.assert_rank(points, 2)
     chex.assert_shape(gmm_init.mu, (None, points.shape[1]))
@@ -261,14 +271,20 @@ def fit(points: Array, gmm_init: GMM, num_iters: int,
             return GMM(g.mu * scale + mean, g.sigma * outer, g.logmass)
     else:
         z, ridge, log_jac, g_in, to_raw = points, EM_RIDGE, 0.0, gmm_init, lambda g: g
+    # the left-out constant dimensions' share of the log-likelihood (see above): -const_ll(var)
+    # per unit weight, for their variance var in the mixture entering the iteration
+    total_w = jnp.sum(_point_weights(points, weights))
+    const_ll = lambda var: 0.5 * int(const_dims) * jnp.log(2.0 * jnp.pi * jnp.asarray(var, dtype)) * total_w
 
-    def step(g):
-        """(next mixture, raw-space log-likelihood of ``g``)"""
+    def step(g, i):
+        """(next mixture, raw-space log-likelihood of ``g``, the i-th mixture of the run)"""
         new, ll = em_step(g, z, weights, ridge)
+        if const_dims:
+            ll = ll - jnp.where(i == 0, const_ll(const_var0), const_ll(EM_RIDGE))
         return new, ll - log_jac
 
     if not early_stop:
-        g, hist = jax.lax.scan(lambda g, _: step(g), g_in, None, length=n_iters)
+        g, hist = jax.lax.scan(step, g_in, jnp.arange(n_iters))
         return to_raw(g), hist
 
     hist0 = jnp.zeros((n_iters,), dtype)
@@ -279,7 +295,7 @@ def fit(points: Array, gmm_init: GMM, num_iters: int,
 
     def body(carry):
         i, g, prev, _, hist = carry
-        new, ll = step(g)
+        new, ll = step(g, i)
         stop = (ll < prev) | (jnp.abs(ll - prev) < CONVERGENCE_TOL * prev)
         hist = hist.at[i].set(ll)
         g = jax.tree.map(lambda a, b: jnp.where(stop, a, b), g, new)

@@ -79,6 +79,10 @@ class Task:
         capsule-box contact for capsules moving in a plane through an axis-aligned box
         (``s3g_jax.envs.collide``; same contacts to float32 rounding, cheaper); only for
         models that qualify (``collide.reason``).
+      fixed_dims: indices of the state dimensions that stay constant within one MDP whatever
+        the actions (a target's position, a planar body's height and its velocity): a fact
+        of the model that a learner may use (the dynamics prior leaves them out of its
+        mixture); a test checks it on rollouts in every split.
       dt: seconds per control step (timestep x substeps).
     """
 
@@ -101,6 +105,7 @@ class Task:
     set_const: bool = False
     exact_limits: bool = False
     planar_walls: bool = False
+    fixed_dims: Tuple[int, ...] = ()
     description: str = ""
 
     # ------------------------------------------------------------------ models

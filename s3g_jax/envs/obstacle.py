@@ -130,5 +130,6 @@ def make_obstacle(tuned: bool = True) -> Task:
         success_fn=obstacle_success,
         varying="height",
         plot_value=lambda p: np.asarray(p["height"]),
+        fixed_dims=(6, 9),  # the particle site's height and vertical velocity (a planar slide)
         description="2-D point mass around a wall to the goal; varying wall height, not observed",
     )

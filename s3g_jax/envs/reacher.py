@@ -23,6 +23,9 @@ MASS_TARGET = (-0.1, 0.1, 0.01)
 BASE_DENSITY = 1000.0
 CAPSULE_VOLUME = np.pi * 0.01**2 * 0.1 + 4.0 / 3.0 * np.pi * 0.01**3  # one link, MuJoCo's capsule
 LINK_LENGTHS = (0.1, 0.11)  # shoulder-elbow, elbow-fingertip: reach 0.21 m
+# State dimensions no action changes within an MDP: the fingertip's height and vertical velocity
+# (hinges about z), the target's position and velocity.
+FIXED_DIMS = (6, 7, 8, 9, 12, 13, 14, 15)
 
 
 def reacher_xml(target=MASS_TARGET, target_half=0.01, target_rgba="0.9 0.1 0.1 1", tuned: bool = True) -> str:
@@ -180,6 +183,7 @@ def make_reacher_mass(tuned: bool = True) -> Task:
         plot_value=lambda p: np.log10(np.asarray(p["density"])) - 4.0,
         set_const=True,
         exact_limits=tuned,
+        fixed_dims=FIXED_DIMS,
         description="2-link reacher; varying arm mass (link density), not observed",
     )
 
@@ -236,5 +240,6 @@ def make_reacher_vision(tuned: bool = True) -> Task:
         image_shape=IMAGE_SHAPE,
         obs_fn=vision_obs,
         exact_limits=tuned,
+        fixed_dims=FIXED_DIMS,
         description="2-link reacher; varying target position, seen only in a 64x80 RGB image of t=0",
     )
