@@ -290,6 +290,7 @@ def prior_moments(prior: DynamicsPrior, points: Array, strength: float = 1.0,
     return mu0, phi, m, n0
 
 
+@linalg.full_precision
 def fit(x: Array, u: Array, prior: Optional[DynamicsPrior] = None, regularization: float = 1e-6,
         strength: float = 1.0, initial_state_var: float = 1e-6, fixed_dims=()) -> LinearDynamics:
     """Fit time-varying linear-Gaussian dynamics to N trajectories of one condition.
