@@ -15,9 +15,13 @@ RL = MDGPSConfig(
     hidden=(40, 40), policy_iterations=1000, sample_on_policy=True)
 
 # ref 2.2, reacher_mdgps_weight_ioc: 6 unlabeled x 10 x 15 = 900 (Table 2)
+# The original keeps the RL file's eta <= 1.0 here too; against a learned cost of order 1e5 that
+# cap leaves the C-step's KL bound without effect (docs/fidelity.md, "mass reacher S3G eta cap"),
+# so the dual variable is free up to the library's default.
 S3G = MDGPSConfig(
     **{**RL.__dict__, "iterations": 15, "num_samples": 10, "entropy_weight": 1.0, "init_var": 5.0,
-       "init_stiffness": 0.5, "init_stiffness_vel": 0.5, "init_final_weight": 0.5})
+       "init_stiffness": 0.5, "init_stiffness_vel": 0.5, "init_final_weight": 0.5,
+       "max_eta": MDGPSConfig.max_eta})
 
 CONFIG = ExperimentConfig(
     task="reacher_mass",

@@ -26,7 +26,6 @@ import experiments
 from s3g_jax import envs
 from s3g_jax import evaluate as evaluate_lib
 from s3g_jax import train
-from s3g_jax.algo.mdgps import MDGPSConfig
 
 METHODS = ("rl", "regression", "s3g", "oracle")
 
@@ -51,10 +50,9 @@ VARIANTS = {"s3g_uniform": ("s3g", _with_ioc(importance_weights="uniform")),
             "s3g_margin01": ("s3g", _with_ioc(mono_margin=0.1)),
             "s3g_margin001": ("s3g", _with_ioc(mono_margin=0.01)),
             "s3g_margin001_uniform": ("s3g", _with_ioc(mono_margin=0.01, importance_weights="uniform")),
-            # the C-step's dual variable without the original's cap (the mass reacher's eta <= 1.0,
-            # which its learned cost of order 1e5 leaves without effect on the KL)
-            "s3g_eta_uncapped": ("s3g", lambda c: dataclasses.replace(
-                c, s3g=dataclasses.replace(c.s3g, max_eta=MDGPSConfig.max_eta)))}
+            # the C-step's dual variable capped at the original's 1.0 (its mass-reacher S3G setting,
+            # under which the learned cost of order 1e5 leaves the KL bound without effect)
+            "s3g_eta_cap1": ("s3g", lambda c: dataclasses.replace(c, s3g=dataclasses.replace(c.s3g, max_eta=1.0)))}
 NAMES = {"rl": "RL policy", "regression": "reward regression", "s3g": "S3G", "oracle": "oracle",
          "s3g_uniform": "S3G, uniform weights",
          "s3g_original": "S3G, the original's weights",
@@ -62,7 +60,7 @@ NAMES = {"rl": "RL policy", "regression": "reward regression", "s3g": "S3G", "or
          "s3g_reward20": "S3G, reward kept after 20 iterations",
          "s3g_margin01": "S3G, monotonic margin 0.1", "s3g_margin001": "S3G, monotonic margin 0.01",
          "s3g_margin001_uniform": "S3G, monotonic margin 0.01, uniform weights",
-         "s3g_eta_uncapped": "S3G, C-step eta uncapped"}
+         "s3g_eta_cap1": "S3G, C-step eta <= 1 (the original's)"}
 
 
 def _columns(present):
