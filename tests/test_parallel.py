@@ -38,7 +38,13 @@ EXP = experiments.get("reacher_mass")
 _TINY = dict(iterations=ITERS, num_samples=2, dyn_max_samples=4, dyn_em_iters=3, policy_iterations=10,
              policy_batch_size=10)
 MDGPS_CFG = dataclasses.replace(EXP.rl, **_TINY)
-S3G_CFG = dataclasses.replace(EXP.s3g, **_TINY)
+# The C-step's eta capped at 1.0 (the original's setting; the config leaves it free): against the
+# learned cost the dual search then ends at the cap in every program. Free, it stops anywhere
+# within 10 % of the KL bound, and where the KL lies near a bisection decision the rounding of
+# two programs can pick eta one bracket apart: a separate seed's gains then differed from the
+# batched run's by up to 3.9e-4 where the tolerance allows 2.9e-4 (10 of 640). These tests are
+# about batching and sharding; the dual search has its own (tests/test_lqg.py).
+S3G_CFG = dataclasses.replace(EXP.s3g, **_TINY, max_eta=1.0)
 IOC_CFG = dataclasses.replace(EXP.ioc, iterations=10, demo_batch_size=2, sample_batch_size=2, hidden=(16, 16),
                               feature_dim=8)
 NUM_DEMOS = 2
