@@ -53,6 +53,39 @@ def assert_trees_close(got, want, rtol=1e-4, what="", skip=()):
         np.testing.assert_allclose(a, b, rtol=0, atol=tol * scale + 1e-6, err_msg=f"{what}{path}")
 
 
+def assert_controllers_close(got, want, x, rtol, what=""):
+    """Two batches of linear-Gaussian controllers (leading M axis) give the same mean actions
+    K_t x_t + k_t on the states x [M, N, T, dX], and the same covariances.
+
+    The raw gains are not compared one by one: where the state is over-complete (the
+    reachers' fingertip position is a function of the joint angles) the samples barely vary
+    along some direction, the C-step's gain along it is ill-determined, and float32 rounding
+    between two programs moves a few entries of K by far more than it moves any action."""
+    mean = lambda c: np.einsum("mtux,mntx->mntu", np.asarray(c.K), np.asarray(x)) + np.asarray(c.k)[:, None]
+    a, b = mean(got), mean(want)
+    np.testing.assert_allclose(a, b, rtol=0, atol=rtol * np.max(np.abs(b)) + 1e-6, err_msg=f"{what}actions")
+    b_cov = np.asarray(want.cov)
+    np.testing.assert_allclose(np.asarray(got.cov), b_cov, rtol=0, atol=rtol * np.max(np.abs(b_cov)) + 1e-6,
+                               err_msg=f"{what}covariances")
+
+
+def assert_dynamics_close(got, want, x, u, rtol, what=""):
+    """Two batches of fitted linear-Gaussian dynamics (leading M axis) give the same predictions
+    F_t [x_t; u_t] + f_t on the samples x [M, N, T, dX], u [M, N, T, dU], and the same noise
+    and initial-state distributions (the noise 10x looser, as an ILL_CONDITIONED leaf).
+
+    As for the controllers, the raw coefficients along directions in which the samples barely
+    vary (the over-complete state) are ill-determined, and rounding moves them freely."""
+    xu = np.concatenate([np.asarray(x), np.asarray(u)], axis=-1)
+    pred = lambda d: np.einsum("mtxy,mnty->mntx", np.asarray(d.F), xu) + np.asarray(d.f)[:, None]
+    close = lambda a, b, tol, name: np.testing.assert_allclose(
+        a, b, rtol=0, atol=tol * np.max(np.abs(b)) + 1e-6, err_msg=f"{what}{name}")
+    close(pred(got), pred(want), rtol, "predictions")
+    close(np.asarray(got.cov), np.asarray(want.cov), 10 * rtol, "cov")
+    close(np.asarray(got.x0_mean), np.asarray(want.x0_mean), rtol, "x0_mean")
+    close(np.asarray(got.x0_cov), np.asarray(want.x0_cov), rtol, "x0_cov")
+
+
 def assert_networks_close(algo, got, want, rtol, what=""):
     """The two states' networks give the same actions on the states they were trained on.
 

@@ -7,6 +7,7 @@ default run: ``python -m pytest -m slow tests/test_vision_seeds.py``.
 """
 
 import dataclasses
+import functools
 
 import jax
 import numpy as np
@@ -15,7 +16,7 @@ import pytest
 from experiments import table1
 from s3g_jax import train
 
-from test_mdgps import assert_trees_close
+from test_mdgps import assert_controllers_close, assert_dynamics_close, assert_trees_close
 
 pytestmark = pytest.mark.slow
 
@@ -52,15 +53,22 @@ def test_vision_s3g_seeds_batched_equal_separate_runs(tmp_path):
         # the frozen trunk is the seed's RL trunk, bit for bit
         for x, y in zip(jax.tree.leaves(trunk(r)), jax.tree.leaves(trunk(rl))):
             np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
-        # float32 rounding of the batched conv and C-step (a few controller gains by up to 2 % of
-        # their scale after the dual search), far below the difference between the seeds
-        assert_trees_close(r.state._replace(policy=None), a.state._replace(policy=None), rtol=0.05,
-                           what=f"seed {r.seed} ", skip=(".proposals",))
-        assert_trees_close(r.state.policy, a.state.policy, rtol=0.05, what=f"seed {r.seed} ",
-                           skip=(".policy", ".opt_state", ".prev.lin"))
-        # the networks by their actions on fresh samples of the separate run's policy
+        # float32 rounding of the batched conv and C-step, far below the difference between the
+        # seeds; the controllers and the networks by their actions on fresh samples of the
+        # separate run's policy
         algo = r.trainer.algo.algo
         _, traj = jax.jit(algo.sample)(a.state.policy)
+        assert_trees_close(r.state._replace(policy=None), a.state._replace(policy=None), rtol=0.05,
+                           what=f"seed {r.seed} ", skip=(".proposals",))
+        controllers = (".traj", ".prev.traj", ".prev.new_traj")
+        assert_trees_close(r.state.policy, a.state.policy, rtol=0.05, what=f"seed {r.seed} ",
+                           skip=(".policy", ".opt_state", ".prev.lin", ".prev.dynamics") + controllers)
+        pick = lambda st, name: functools.reduce(getattr, name.strip(".").split("."), st.policy)
+        for name in controllers:
+            assert_controllers_close(pick(r.state, name), pick(a.state, name), traj.x, rtol=0.05,
+                                     what=f"seed {r.seed} {name} ")
+        assert_dynamics_close(r.state.policy.prev.dynamics, a.state.policy.prev.dynamics, traj.x, traj.u,
+                              rtol=0.05, what=f"seed {r.seed} .prev.dynamics ")
         act = lambda st: np.asarray(actions(algo, st.policy.policy, traj))
         want = act(a.state)
         np.testing.assert_allclose(act(r.state), want, rtol=0, atol=0.05 * np.abs(want).max())
