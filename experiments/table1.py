@@ -641,7 +641,10 @@ def merge(paths, out_dir):
         summary.update(d["summary"])
         labeled.update(d.get("rl_labeled") or {})
         seeds, machine = d["seeds"], d["machine"]
-        sources.append((sorted(d["summary"]), d.get("wall_seconds"), d.get("machine")))  # None: built by --collect
+        if d.get("sources"):  # a merged table: its own runs, in their order
+            sources += [(sorted(r["tasks"]), r["wall_seconds"], r["machine"]) for r in d["sources"]]
+        else:
+            sources.append((sorted(d["summary"]), d.get("wall_seconds"), d.get("machine")))  # None: built by --collect
     walls = [w for _, w, _ in sources]
     disjoint = sum(len(t) for t, _, _ in sources) == len({x for t, _, _ in sources for x in t})
     wall = None if None in walls or not disjoint else float(sum(walls))

@@ -29,7 +29,7 @@ from s3g_jax.algo import mdgps
 from s3g_jax.algo import s3g as s3g_lib
 from s3g_jax.control import lqg
 
-from test_mdgps import assert_networks_close, assert_trees_close
+from test_mdgps import assert_controllers_close, assert_networks_close, assert_trees_close
 
 T = 10
 SEEDS = 2
@@ -113,10 +113,8 @@ def assert_linearisations_close(got, want, rtol=RTOL, what=""):
     almost free, so two programs that sum in another order move them apart (seen: 30 % on a few
     such entries on one CPU type) while K x + k stays put."""
     mean, _ = jax.vmap(lqg.forward)(want.dynamics, want.new_traj)  # [M, T, dX + dU]
-    x = mean[..., :want.lin.K.shape[-1]]
-    act = lambda lin: np.asarray(jnp.einsum("mtux,mtx->mtu", lin.K, x) + lin.k)
-    assert_trees_close(act(got.lin), act(want.lin), rtol=rtol, what=f"{what}.prev.lin K x + k")
-    assert_trees_close(got.lin.cov, want.lin.cov, rtol=rtol, what=f"{what}.prev.lin.cov")
+    x = mean[:, None, :, :want.lin.K.shape[-1]]  # one "sample" per condition: [M, 1, T, dX]
+    assert_controllers_close(got.lin, want.lin, x, rtol=rtol, what=f"{what}.prev.lin ")
 
 
 def assert_proposals_close(got, want, rtol=RTOL, what=""):

@@ -205,6 +205,13 @@ def test_merge_joins_tables_later_rows_win_and_wall_times_add_only_for_disjoint_
     assert "| obstacle | 100 ± 0% | 65% |" in text
     assert "- obstacle, reacher_mass: 2.0 min on m" in text and "- obstacle: 1.0 min on m" in text
     assert "| obstacle | 100 / 100 % | 100 % |" in text and "| reacher_mass | 100 / 100 % | 100 % |" in text
+    # a merged table merged again keeps its own runs, then the new file's
+    table1.merge([str(tmp_path / "out" / "table1.json"), paths[2]], str(tmp_path / "out3"))
+    again = json.load(open(tmp_path / "out3" / "table1.json"))
+    assert [s["tasks"] for s in again["sources"]] == [["obstacle", "reacher_mass"], ["obstacle"], ["cheetah_jump"]]
+    assert [s["wall_seconds"] for s in again["sources"]] == [120.0, 60.0, 30.0] and again["wall_seconds"] is None
+    text = open(tmp_path / "out3" / "table1.md").read()
+    assert "- obstacle: 1.0 min on m" in text and "- cheetah_jump: 0.5 min on m" in text
     a["wall_seconds"] = None  # a table built by --collect has no wall time
     with open(paths[0], "w") as f:
         json.dump(a, f)
