@@ -36,6 +36,13 @@ def leaf_paths(tree):
 ILL_CONDITIONED = (".prev.cost.c0", ".prev.dynamics.cov")
 
 
+def assert_close_to_scale(got, want, rtol, msg=""):
+    """|got - want| <= rtol * max|want| + 1e-6 elementwise (the scale 0 for an empty array)."""
+    got, want = np.asarray(got), np.asarray(want)
+    scale = float(np.max(np.abs(want))) if want.size else 0.0
+    np.testing.assert_allclose(got, want, rtol=0, atol=rtol * scale + 1e-6, err_msg=msg)
+
+
 def assert_trees_close(got, want, rtol=1e-4, what="", skip=()):
     """Every leaf equal up to float32 rounding: |got - want| <= rtol * max|want| (+ tiny),
     10x looser for ILL_CONDITIONED leaves; integer and boolean leaves exactly."""
@@ -48,9 +55,8 @@ def assert_trees_close(got, want, rtol=1e-4, what="", skip=()):
         if not np.issubdtype(b.dtype, np.floating):
             np.testing.assert_array_equal(a, b, err_msg=f"{what}{path}")
             continue
-        scale = float(np.max(np.abs(b))) if b.size else 0.0
         tol = rtol * (10.0 if path in ILL_CONDITIONED else 1.0)
-        np.testing.assert_allclose(a, b, rtol=0, atol=tol * scale + 1e-6, err_msg=f"{what}{path}")
+        assert_close_to_scale(a, b, tol, f"{what}{path}")
 
 
 def assert_controllers_close(got, want, x, rtol, what=""):
@@ -62,11 +68,8 @@ def assert_controllers_close(got, want, x, rtol, what=""):
     along some direction, the C-step's gain along it is ill-determined, and float32 rounding
     between two programs moves a few entries of K by far more than it moves any action."""
     mean = lambda c: np.einsum("mtux,mntx->mntu", np.asarray(c.K), np.asarray(x)) + np.asarray(c.k)[:, None]
-    a, b = mean(got), mean(want)
-    np.testing.assert_allclose(a, b, rtol=0, atol=rtol * np.max(np.abs(b)) + 1e-6, err_msg=f"{what}actions")
-    b_cov = np.asarray(want.cov)
-    np.testing.assert_allclose(np.asarray(got.cov), b_cov, rtol=0, atol=rtol * np.max(np.abs(b_cov)) + 1e-6,
-                               err_msg=f"{what}covariances")
+    assert_close_to_scale(mean(got), mean(want), rtol, f"{what}actions")
+    assert_close_to_scale(got.cov, want.cov, rtol, f"{what}covariances")
 
 
 def assert_dynamics_close(got, want, x, u, rtol, what=""):
@@ -78,12 +81,10 @@ def assert_dynamics_close(got, want, x, u, rtol, what=""):
     vary (the over-complete state) are ill-determined, and rounding moves them freely."""
     xu = np.concatenate([np.asarray(x), np.asarray(u)], axis=-1)
     pred = lambda d: np.einsum("mtxy,mnty->mntx", np.asarray(d.F), xu) + np.asarray(d.f)[:, None]
-    close = lambda a, b, tol, name: np.testing.assert_allclose(
-        a, b, rtol=0, atol=tol * np.max(np.abs(b)) + 1e-6, err_msg=f"{what}{name}")
-    close(pred(got), pred(want), rtol, "predictions")
-    close(np.asarray(got.cov), np.asarray(want.cov), 10 * rtol, "cov")
-    close(np.asarray(got.x0_mean), np.asarray(want.x0_mean), rtol, "x0_mean")
-    close(np.asarray(got.x0_cov), np.asarray(want.x0_cov), rtol, "x0_cov")
+    assert_close_to_scale(pred(got), pred(want), rtol, f"{what}predictions")
+    assert_close_to_scale(got.cov, want.cov, 10 * rtol, f"{what}cov")
+    assert_close_to_scale(got.x0_mean, want.x0_mean, rtol, f"{what}x0_mean")
+    assert_close_to_scale(got.x0_cov, want.x0_cov, rtol, f"{what}x0_cov")
 
 
 def assert_networks_close(algo, got, want, rtol, what=""):
@@ -95,8 +96,7 @@ def assert_networks_close(algo, got, want, rtol, what=""):
     x = np.asarray(want.dyn_prior.buffer_x)[np.asarray(want.dyn_prior.buffer_weight) > 0]
     obs = jnp.asarray(x.reshape(-1, x.shape[-1]))
     act = lambda s: np.asarray(jax.vmap(algo.apply_fn, in_axes=(None, 0))(s.policy, obs))
-    a, b = act(got), act(want)
-    np.testing.assert_allclose(a, b, rtol=0, atol=rtol * np.max(np.abs(b)) + 1e-6, err_msg=f"{what}actions")
+    assert_close_to_scale(act(got), act(want), rtol, f"{what}actions")
     np.testing.assert_allclose(np.asarray(got.policy_var), np.asarray(want.policy_var), rtol=rtol)
 
 

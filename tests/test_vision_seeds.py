@@ -7,7 +7,6 @@ default run: ``python -m pytest -m slow tests/test_vision_seeds.py``.
 """
 
 import dataclasses
-import functools
 
 import jax
 import numpy as np
@@ -60,12 +59,12 @@ def test_vision_s3g_seeds_batched_equal_separate_runs(tmp_path):
         _, traj = jax.jit(algo.sample)(a.state.policy)
         assert_trees_close(r.state._replace(policy=None), a.state._replace(policy=None), rtol=0.05,
                            what=f"seed {r.seed} ", skip=(".proposals",))
-        controllers = (".traj", ".prev.traj", ".prev.new_traj")
+        controllers = {".traj": lambda p: p.traj, ".prev.traj": lambda p: p.prev.traj,
+                       ".prev.new_traj": lambda p: p.prev.new_traj}
         assert_trees_close(r.state.policy, a.state.policy, rtol=0.05, what=f"seed {r.seed} ",
-                           skip=(".policy", ".opt_state", ".prev.lin", ".prev.dynamics") + controllers)
-        pick = lambda st, name: functools.reduce(getattr, name.strip(".").split("."), st.policy)
-        for name in controllers:
-            assert_controllers_close(pick(r.state, name), pick(a.state, name), traj.x, rtol=0.05,
+                           skip=(".policy", ".opt_state", ".prev.lin", ".prev.dynamics") + tuple(controllers))
+        for name, pick in controllers.items():
+            assert_controllers_close(pick(r.state.policy), pick(a.state.policy), traj.x, rtol=0.05,
                                      what=f"seed {r.seed} {name} ")
         assert_dynamics_close(r.state.policy.prev.dynamics, a.state.policy.prev.dynamics, traj.x, traj.u,
                               rtol=0.05, what=f"seed {r.seed} .prev.dynamics ")
