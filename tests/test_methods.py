@@ -13,7 +13,7 @@ import pytest
 import experiments
 import s3g_jax.envs as envs
 from s3g_jax import evaluate
-from s3g_jax.algo import methods, s3g
+from s3g_jax.algo import mdgps, methods, s3g
 from s3g_jax.types import NetworkPolicy
 from test_mdgps import RL_CFG, rl_run
 from test_s3g import IOC_CFG, NUM_DEMOS, S3G_CFG
@@ -111,3 +111,26 @@ def test_seeds(rl0):
     assert rl1.history[0]["true_cost"] != rl0.history[0]["true_cost"]
     p0, p1 = jax.tree.leaves(rl0.state.policy), jax.tree.leaves(rl1.state.policy)
     assert any(not np.allclose(np.asarray(a), np.asarray(b)) for a, b in zip(p0, p1))
+
+
+def test_demonstrations_from_another_run(task, rl0):
+    """``demo_result`` (the guided-cost-learning diagnostic, experiments/gcl_check.py): the
+    demonstrations are that run's rollouts in that run's MDPs. Here the RL network run in the
+    unlabeled MDPs stands in for an oracle run: its demos must be the rollouts of that policy in
+    the six unlabeled arms, drawn with the key the default demos use, not those of the labeled arms."""
+    cfg = methods._part(EXP, "oracle", 0)
+    algo_u = mdgps.MDGPS(task, task.unlabeled(), cfg, labeled=True)
+    stand_in = methods.RunResult("oracle", task, 0, methods.Trainer("oracle", task, EXP, 0, algo_u, cfg.iterations,
+                                                                    algo_u.init), rl0.state, [])
+    trainer = methods.build(TASK, "s3g", EXP, 0, rl_result=rl0, demo_result=stand_in)
+    got = trainer.algo.demos
+    M = task.unlabeled()["density"].shape[0]
+    assert got.counts.shape == (M,) and got.x.shape[0] == M * EXP.num_demos
+    k_demo = jax.random.split(jax.random.PRNGKey(0 + 1000))[0]
+    want, _ = s3g.make_demos(task, algo_u, rl0.state, k_demo, EXP.num_demos)
+    for a, b in zip(leaves(got), leaves(want)):
+        np.testing.assert_array_equal(a, b)
+    default = methods.build(TASK, "s3g", EXP, 0, rl_result=rl0).algo.demos
+    assert default.counts.shape == (task.labeled()["density"].shape[0],)
+    with pytest.raises(ValueError, match="demo_result.*regression"):
+        methods.build(TASK, "regression", EXP, 0, rl_result=rl0, demo_result=stand_in)

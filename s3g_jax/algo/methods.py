@@ -129,12 +129,20 @@ def _init_from_rl(task, cfg: mdgps.MDGPSConfig, rl_result: "RunResult"):
 
 
 def build(task_name: str, method: str, config=None, seed: int = 0, rl_result: Optional["RunResult"] = None,
-          progress: Optional[Callable[[int, dict], None]] = None) -> Trainer:
+          progress: Optional[Callable[[int, dict], None]] = None,
+          demo_result: Optional["RunResult"] = None) -> Trainer:
     """A ``Trainer`` for ``method`` on ``task_name``.
 
     ``config``: an ``experiments.ExperimentConfig`` (default: the task's). ``regression`` and
     ``s3g`` need the RL policy: pass ``rl_result``, or it is trained first (same seed),
     reporting through ``progress``.
+
+    ``demo_result`` (a diagnostic, ``s3g`` only): the run whose final policy draws the
+    demonstrations, in that run's own MDPs, instead of the RL policy in the labeled MDPs. The
+    oracle's run makes S3G plain guided cost learning in the unlabeled MDPs, with demonstrations
+    of the task solved there (``experiments.gcl_check``): it breaks the information barrier on
+    purpose, to tell a reward learner that cannot fit good demonstrations from a reward that does
+    not carry over from the labeled MDPs. The reward's features stay those of the RL trunk.
     """
     _check_method(method)
     task = envs.make(task_name)
@@ -167,10 +175,20 @@ def build(task_name: str, method: str, config=None, seed: int = 0, rl_result: Op
     context_fn = s3g_lib.image_context if finetune else vision_context(task, algo_rl)
     key = jax.random.PRNGKey(seed + 1000)
     k_demo, k_reg = jax.random.split(key)
-    demos, demo_traj = s3g_lib.make_demos(task, algo_rl, rl_state, k_demo, config.num_demos, context_fn)
+    if demo_result is None:
+        demos, demo_traj = s3g_lib.make_demos(task, algo_rl, rl_state, k_demo, config.num_demos, context_fn)
+    else:
+        if method != "s3g":
+            raise ValueError(f"demo_result: only S3G learns from demonstrations (got method {method!r}); leave it None")
+        rl_context = None if context_fn is None else (lambda traj, _policy: context_fn(traj, rl_state.policy))
+        demos, demo_traj = s3g_lib.make_demos(task, demo_result.trainer.algo,
+                                              demo_result.trainer.policy_state(demo_result.state), k_demo,
+                                              config.num_demos, rl_context)
     if int(np.asarray(demos.valid).sum()) == 0:
-        raise NoDemonstrations(f"{task_name}: none of the RL policy's {demos.valid.shape[0]} rollouts in the labeled "
-                           f"MDPs succeeded, so there are no demonstrations for {method}; train the RL policy longer")
+        source = ("the RL policy's", "the labeled MDPs", "train the RL policy longer") if demo_result is None else (
+            f"the {demo_result.method} policy's", "its MDPs", f"train the {demo_result.method} policy longer")
+        raise NoDemonstrations(f"{task_name}: none of {source[0]} {demos.valid.shape[0]} rollouts in {source[1]} "
+                               f"succeeded, so there are no demonstrations for {method}; {source[2]}")
 
     policy_init = _init_from_rl(task, cfg, rl_result) if config.init_from_rl else None
     if task.image_shape is not None and cfg.mode == "mdgps":
