@@ -31,7 +31,11 @@ CONFIG = ExperimentConfig(
     s3g=S3G,
     regression=S3G,  # ref 2.4: everything else as S3G
     oracle=RL,  # the RL config on the 0.5 wall: 600 (Table 2)
-    ioc=IOCConfig(iterations=2000, demo_batch_size=10, sample_batch_size=10, wu=1e-4),  # ref 2.4
+    # ref 2.4, but the reward kept after the first 20 of the 70 iterations (the original's
+    # ioc_maxent_iter, which its mass-reacher config sets): updated in every iteration, the loop of
+    # reward and policy updates collapses on this task even in the labeled MDP, from the RL
+    # policy's demonstrations there; chosen in that labeled-MDP validation (docs/fidelity.md)
+    ioc=IOCConfig(iterations=2000, demo_batch_size=10, sample_batch_size=10, wu=1e-4, update_iterations=20),
     regression_fit=RegressionConfig(iterations=10000, batch_size=20),  # ref 2.4
     num_demos=20,  # ref 2.4
     init_from_rl=True,  # paper 5.1

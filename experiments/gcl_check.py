@@ -1,6 +1,7 @@
-"""Diagnostic: S3G's reward learning given demonstrations in the unlabeled MDPs themselves.
+"""Diagnostic: S3G's reward learning given demonstrations in the MDPs the policy trains in.
 
     python -m experiments.gcl_check reacher_vision --runs RUNS [--seeds 0 1 2] [--out DIR]
+        [--mdps unlabeled|labeled] [--set KEY=VALUE ...] [--tag NAME]
 
 ``RUNS`` is a Table 1 run directory (``RUNS/<task>/seed<S>/{rl,oracle}``, finished). For each
 seed the oracle's final policy (trained with the true reward in the unlabeled MDPs) draws the
@@ -11,9 +12,14 @@ Table 1. It separates two ways S3G can fail: if the reward learner cannot turn d
 the solved task into a reward that the policy optimiser follows, S3G fails here too; if it can,
 what fails in S3G is the reward's transfer from the labeled MDPs.
 
-Prints, per seed, the success (each policy's mean action) of the oracle (the demonstrator), of
-this run and of the run's own noisy samples in the unlabeled MDPs (last iteration), and writes
-``OUT/<task>_seed<S>.json`` with the per-iteration metrics.
+``--mdps labeled`` is the same loop in the labeled MDPs, with the RL policy's demonstrations
+(D_piRL, as S3G draws them) and the policy trained there: a validation run that looks at no
+unlabeled MDP (it needs only the RL run), in which S3G's settings (``--set``, as ``s3g run``
+takes them) can be compared by their success, measurable there.
+
+Prints, per seed, the success (each policy's mean action) of the demonstrator, of this run and
+of the run's own noisy samples (last iteration) in the MDPs it trained in, and writes
+``OUT/<task>_<mdps>[_<tag>]_seed<S>.json`` with the per-iteration metrics.
 """
 
 from __future__ import annotations
@@ -29,18 +35,21 @@ import numpy as np
 from s3g_jax import evaluate as evaluate_lib
 from s3g_jax import train
 from s3g_jax.algo import methods
+from s3g_jax.cli import apply_overrides
 
 
-def run_seed(task_name: str, runs: str, seed: int) -> dict:
+def run_seed(task_name: str, runs: str, seed: int, mdps: str = "unlabeled", overrides=()) -> dict:
     base = os.path.join(runs, task_name, f"seed{seed}")
-    for m in ("rl", "oracle"):
+    needed = ("rl", "oracle") if mdps == "unlabeled" else ("rl",)
+    for m in needed:
         if not os.path.exists(os.path.join(base, m, "eval.json")):
             raise FileNotFoundError(f"{os.path.join(base, m)}: no finished {m} run; run experiments.table1 "
-                                    f"--tasks {task_name} --methods rl oracle --runs {runs} first")
+                                    f"--tasks {task_name} --methods {' '.join(needed)} --runs {runs} first")
     rl = train.load_run(os.path.join(base, "rl"))
-    oracle = train.load_run(os.path.join(base, "oracle"), rl)
-    config = rl.trainer.config
-    trainer = methods.build(task_name, "s3g", config, seed, rl_result=rl, demo_result=oracle)
+    demonstrator = train.load_run(os.path.join(base, "oracle"), rl) if mdps == "unlabeled" else rl
+    config = apply_overrides(rl.trainer.config, overrides)
+    trainer = methods.build(task_name, "s3g", config, seed, rl_result=rl,
+                            demo_result=demonstrator if mdps == "unlabeled" else None, train_mdps=mdps)
     cfg = config.part("s3g")
     state = trainer.init()
     history, t0 = [], time.perf_counter()
@@ -55,19 +64,24 @@ def run_seed(task_name: str, runs: str, seed: int) -> dict:
     key = jax.random.PRNGKey(10_000 + seed)
     ev = lambda pol: evaluate_lib.evaluate(trainer.task, pol, key, config.eval_rollouts, backend=cfg.backend,
                                            smooth_noise=cfg.smooth_noise, noise=config.eval_noise)
-    mine, demo = ev(trainer.final_policy(state)), ev(oracle.policy)
-    return {"task": task_name, "seed": seed, "seconds": time.perf_counter() - t0,
+    mine, demo = ev(trainer.final_policy(state)), ev(demonstrator.policy)
+    return {"task": task_name, "seed": seed, "mdps": mdps, "overrides": list(overrides),
+            "demonstrator": demonstrator.method, "seconds": time.perf_counter() - t0,
             "num_demos": int(np.asarray(trainer.algo.demos.valid).sum()),
             "gcl": {k: np.asarray(v).tolist() for k, v in mine.items()},
-            "oracle": {k: np.asarray(v).tolist() for k, v in demo.items()},
+            "demonstrator_eval": {k: np.asarray(v).tolist() for k, v in demo.items()},
             "history": history}
 
 
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("task")
-    p.add_argument("--runs", required=True, help="a finished Table 1 run directory with the rl and oracle runs")
+    p.add_argument("--runs", required=True, help="a finished Table 1 run directory with the rl (and oracle) runs")
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    p.add_argument("--mdps", choices=("unlabeled", "labeled"), default="unlabeled",
+                   help="unlabeled: the oracle's demonstrations there; labeled: the RL policy's (a validation run)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="a config override, as for s3g run")
+    p.add_argument("--tag", default="", help="a name for this setting in the output files")
     p.add_argument("--out", default=None, help="directory for the per-seed JSON (default: RUNS/gcl_check)")
     args = p.parse_args(argv)
     from s3g_jax import cache
@@ -77,17 +91,21 @@ def main(argv=None) -> None:
     os.makedirs(out, exist_ok=True)
     rows = []
     for s in args.seeds:
-        r = run_seed(args.task, args.runs, s)
-        with open(os.path.join(out, f"{args.task}_seed{s}.json"), "w") as f:
+        r = run_seed(args.task, args.runs, s, args.mdps, args.set)
+        name = "_".join([args.task, args.mdps] + ([args.tag] if args.tag else []) + [f"seed{s}"])
+        with open(os.path.join(out, name + ".json"), "w") as f:
             json.dump(r, f)
         last = r["history"][-1]
-        rows.append((s, 100 * np.mean(r["oracle"]["unlabeled"]), 100 * np.mean(r["gcl"]["unlabeled"]),
+        rows.append((s, 100 * np.mean(r["demonstrator_eval"][args.mdps]), 100 * np.mean(r["gcl"][args.mdps]),
                      100 * np.mean(last["success"]), 100 * np.mean(r["gcl"]["test"]),
-                     100 * np.mean(r["oracle"]["test"]), r["num_demos"], r["seconds"]))
-    print(f"\n{args.task}: guided cost learning from the oracle's demonstrations in the unlabeled MDPs")
-    print("seed | oracle, unlabeled | GCL, unlabeled | GCL samples (last iteration) | GCL test | oracle test | demos | s")
+                     100 * np.mean(r["demonstrator_eval"]["test"]), r["num_demos"], r["seconds"]))
+    who = "the oracle's" if args.mdps == "unlabeled" else "the RL policy's"
+    print(f"\n{args.task}: guided cost learning in the {args.mdps} MDPs from {who} demonstrations there"
+          + (f" ({', '.join(args.set)})" if args.set else ""))
+    print(f"seed | demonstrator, {args.mdps} | GCL, {args.mdps} | GCL samples (last iteration) | GCL test | "
+          "demonstrator test | demos | s")
     for row in rows:
-        print("%4d | %16.0f%% | %13.0f%% | %27.0f%% | %7.0f%% | %10.0f%% | %5d | %.0f" % row)
+        print("%4d | %20.0f%% | %13.0f%% | %27.0f%% | %7.0f%% | %16.0f%% | %5d | %.0f" % row)
 
 
 if __name__ == "__main__":

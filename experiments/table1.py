@@ -45,6 +45,9 @@ VARIANTS = {"s3g_uniform": ("s3g", _with_ioc(importance_weights="uniform")),
             "s3g_finetune": ("s3g", _with_ioc(train_conv=True)),
             # the reward updated in the first 20 S3G iterations only (the original's ioc_maxent_iter)
             "s3g_reward20": ("s3g", _with_ioc(update_iterations=20)),
+            # the reward updated in every S3G iteration (the original's default; the cheetah's
+            # config keeps it after 20, docs/fidelity.md)
+            "s3g_reward_every": ("s3g", _with_ioc(update_iterations=-1)),
             # the monotonic regulariser's margin cut from the original's 1 per step (supposed to
             # shrink the learned cost's scale; it did not, docs/results/README.md)
             "s3g_margin01": ("s3g", _with_ioc(mono_margin=0.1)),
@@ -58,6 +61,7 @@ NAMES = {"rl": "RL policy", "regression": "reward regression", "s3g": "S3G", "or
          "s3g_original": "S3G, the original's weights",
          "s3g_original_demos": "S3G, the original's weights, demos in Z", "s3g_finetune": "S3G, conv fine-tuned",
          "s3g_reward20": "S3G, reward kept after 20 iterations",
+         "s3g_reward_every": "S3G, reward updated in every iteration",
          "s3g_margin01": "S3G, monotonic margin 0.1", "s3g_margin001": "S3G, monotonic margin 0.01",
          "s3g_margin001_uniform": "S3G, monotonic margin 0.01, uniform weights",
          "s3g_eta_cap1": "S3G, C-step eta <= 1 (the original's)"}

@@ -134,3 +134,9 @@ def test_demonstrations_from_another_run(task, rl0):
     assert default.counts.shape == (task.labeled()["density"].shape[0],)
     with pytest.raises(ValueError, match="demo_result.*regression"):
         methods.build(TASK, "regression", EXP, 0, rl_result=rl0, demo_result=stand_in)
+    # the validation run: S3G in the labeled MDPs, with the default (labeled) demonstrations
+    val = methods.build(TASK, "s3g", EXP, 0, rl_result=rl0, train_mdps="labeled").algo
+    np.testing.assert_array_equal(val.algo.params["density"], task.labeled()["density"])
+    assert default.counts.shape == val.demos.counts.shape
+    with pytest.raises(ValueError, match="train_mdps.*'test'"):
+        methods.build(TASK, "s3g", EXP, 0, rl_result=rl0, train_mdps="test")

@@ -130,7 +130,7 @@ def _init_from_rl(task, cfg: mdgps.MDGPSConfig, rl_result: "RunResult"):
 
 def build(task_name: str, method: str, config=None, seed: int = 0, rl_result: Optional["RunResult"] = None,
           progress: Optional[Callable[[int, dict], None]] = None,
-          demo_result: Optional["RunResult"] = None) -> Trainer:
+          demo_result: Optional["RunResult"] = None, train_mdps: str = "unlabeled") -> Trainer:
     """A ``Trainer`` for ``method`` on ``task_name``.
 
     ``config``: an ``experiments.ExperimentConfig`` (default: the task's). ``regression`` and
@@ -143,6 +143,11 @@ def build(task_name: str, method: str, config=None, seed: int = 0, rl_result: Op
     of the task solved there (``experiments.gcl_check``): it breaks the information barrier on
     purpose, to tell a reward learner that cannot fit good demonstrations from a reward that does
     not carry over from the labeled MDPs. The reward's features stay those of the RL trunk.
+
+    ``train_mdps`` (``s3g`` and ``regression``): the MDPs the policy trains in, "unlabeled" (the
+    method) or "labeled", a validation run: there the demonstrations come from the MDPs the policy
+    trains in, and its success can be measured, so S3G's settings can be chosen without looking
+    at an unlabeled MDP.
     """
     _check_method(method)
     task = envs.make(task_name)
@@ -163,6 +168,8 @@ def build(task_name: str, method: str, config=None, seed: int = 0, rl_result: Op
             init_fn = lambda key: post(algo.init(key))
         return Trainer(method, task, config, seed, algo, cfg.iterations, init_fn, rl_result)
 
+    if train_mdps not in ("unlabeled", "labeled"):
+        raise ValueError(f"train_mdps: must be 'unlabeled' or 'labeled' (got {train_mdps!r})")
     finetune = method == "s3g" and config.ioc.train_conv
     if finetune and (task.image_shape is None or cfg.mode != "mdgps"):
         raise ValueError(f"ioc.train_conv: fine-tuning conv features needs an image task with a network policy "
@@ -206,7 +213,8 @@ def build(task_name: str, method: str, config=None, seed: int = 0, rl_result: Op
         cost_params_init = cost_net.init_trunk_from_policy(
             cost_net.init_cost(module, jax.random.PRNGKey(config.ioc.seed), example, jnp.zeros(task.dU)),
             rl_state.policy)
-    algo = s3g_lib.S3G(task, cfg, ioc_cfg, demos, context_fn=context_fn, policy_init=policy_init,
+    params = task.labeled() if train_mdps == "labeled" else task.unlabeled()
+    algo = s3g_lib.S3G(task, cfg, ioc_cfg, demos, params=params, context_fn=context_fn, policy_init=policy_init,
                        cost_module=module, cost_params_init=cost_params_init)
     return Trainer(method, task, config, seed, algo, cfg.iterations, algo.init, rl_result)
 
