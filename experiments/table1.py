@@ -230,7 +230,8 @@ def _tie_order(m):
 def work_proxy(task_name, m, num_seeds, quick=False, backend=None):
     """A relative size of the job (task, m) for ``num_seeds`` seeds, from its config: simulated
     steps (iterations x samples x MDPs x T) plus, for S3G, the reward update's trajectory steps
-    (iterations x IOC steps x minibatch trajectories x T). Only its order between jobs matters."""
+    (reward updates x IOC steps x minibatch trajectories x T; the updates are every iteration, or
+    the first ``ioc.update_iterations``). Only its order between jobs matters."""
     config = task_config(task_name, quick, backend)
     method = _method_of(m)
     part = config.part(method)
@@ -239,7 +240,8 @@ def work_proxy(task_name, m, num_seeds, quick=False, backend=None):
     work = part.iterations * part.num_samples * mdps * task.T
     if method == "s3g":
         ioc = config.ioc
-        work += part.iterations * ioc.iterations * (ioc.demo_batch_size + ioc.sample_batch_size) * task.T
+        updates = part.iterations if ioc.update_iterations == -1 else min(part.iterations, ioc.update_iterations)
+        work += updates * ioc.iterations * (ioc.demo_batch_size + ioc.sample_batch_size) * task.T
     return float(work * num_seeds)
 
 
