@@ -170,6 +170,8 @@ def build(task_name: str, method: str, config=None, seed: int = 0, rl_result: Op
 
     if train_mdps not in ("unlabeled", "labeled"):
         raise ValueError(f"train_mdps: must be 'unlabeled' or 'labeled' (got {train_mdps!r})")
+    if demo_result is not None and method != "s3g":
+        raise ValueError(f"demo_result: only S3G learns from demonstrations (got method {method!r}); leave it None")
     finetune = method == "s3g" and config.ioc.train_conv
     if finetune and (task.image_shape is None or cfg.mode != "mdgps"):
         raise ValueError(f"ioc.train_conv: fine-tuning conv features needs an image task with a network policy "
@@ -185,8 +187,6 @@ def build(task_name: str, method: str, config=None, seed: int = 0, rl_result: Op
     if demo_result is None:
         demos, demo_traj = s3g_lib.make_demos(task, algo_rl, rl_state, k_demo, config.num_demos, context_fn)
     else:
-        if method != "s3g":
-            raise ValueError(f"demo_result: only S3G learns from demonstrations (got method {method!r}); leave it None")
         rl_context = None if context_fn is None else (lambda traj, _policy: context_fn(traj, rl_state.policy))
         demos, demo_traj = s3g_lib.make_demos(task, demo_result.trainer.algo,
                                               demo_result.trainer.policy_state(demo_result.state), k_demo,
