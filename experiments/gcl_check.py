@@ -29,10 +29,8 @@ import json
 import os
 import time
 
-import jax
 import numpy as np
 
-from s3g_jax import evaluate as evaluate_lib
 from s3g_jax import train
 from s3g_jax.algo import methods
 from s3g_jax.cli import apply_overrides
@@ -48,29 +46,21 @@ def run_seed(task_name: str, runs: str, seed: int, mdps: str = "unlabeled", over
     rl = train.load_run(os.path.join(base, "rl"))
     demonstrator = train.load_run(os.path.join(base, "oracle"), rl) if mdps == "unlabeled" else rl
     config = apply_overrides(rl.trainer.config, overrides)
-    trainer = methods.build(task_name, "s3g", config, seed, rl_result=rl,
-                            demo_result=demonstrator if mdps == "unlabeled" else None, train_mdps=mdps)
-    cfg = config.part("s3g")
-    state = trainer.init()
-    history, t0 = [], time.perf_counter()
-    for i in range(trainer.iterations):
-        state, metrics = trainer.step(state)
-        methods.check_finite(i, metrics)
-        host = {k: np.asarray(v).tolist() for k, v in jax.device_get(metrics).items()}
-        history.append(host)
-        print(f"  seed {seed} iteration {i + 1}/{trainer.iterations}: learned cost {np.mean(host['cost']):.4g}, "
-              f"samples' success {np.mean(host['success']):.2f}, "
-              f"ESS {np.mean(host.get('ioc_ess', np.nan)):.2f}", flush=True)
-    key = jax.random.PRNGKey(10_000 + seed)
-    ev = lambda pol: evaluate_lib.evaluate(trainer.task, pol, key, config.eval_rollouts, backend=cfg.backend,
-                                           smooth_noise=cfg.smooth_noise, noise=config.eval_noise)
-    mine, demo = ev(trainer.final_policy(state)), ev(demonstrator.policy)
+
+    def progress(i, m):
+        print(f"  seed {seed} iteration {i + 1}: learned cost {np.mean(m['cost']):.4g}, samples' success "
+              f"{np.mean(m['success']):.2f}, ESS {np.mean(m.get('ioc_ess', np.nan)):.2f}", flush=True)
+
+    t0 = time.perf_counter()
+    result = methods.run(task_name, "s3g", config, seed, rl_result=rl, progress=progress,
+                         demo_result=demonstrator if mdps == "unlabeled" else None, train_mdps=mdps)
+    seconds = time.perf_counter() - t0
+    lists = lambda d: {k: np.asarray(v).tolist() for k, v in d.items() if k != "method"}
     return {"task": task_name, "seed": seed, "mdps": mdps, "overrides": list(overrides),
-            "demonstrator": demonstrator.method, "seconds": time.perf_counter() - t0,
-            "num_demos": int(np.asarray(trainer.algo.demos.valid).sum()),
-            "gcl": {k: np.asarray(v).tolist() for k, v in mine.items()},
-            "demonstrator_eval": {k: np.asarray(v).tolist() for k, v in demo.items()},
-            "history": history}
+            "demonstrator": demonstrator.method, "seconds": seconds,
+            "num_demos": int(np.asarray(result.trainer.algo.demos.valid).sum()),
+            "gcl": lists(train.evaluate_run(result)), "demonstrator_eval": lists(train.evaluate_run(demonstrator)),
+            "history": [lists(h) for h in result.history]}
 
 
 def main(argv=None) -> None:

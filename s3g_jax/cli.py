@@ -233,19 +233,11 @@ def _rl_from(run_dir, task, method, config):
 
 
 def cmd_eval(args):
-    import jax
-
-    from s3g_jax import evaluate, train
+    from s3g_jax import train
 
     _check_positive("--rollouts", args.rollouts)
     result = train.load_run(args.dir)
-    meta = train.read_run_meta(args.dir)
-    config = result.trainer.config
-    rollouts = args.rollouts or config.eval_rollouts
-    seed = 10_000 + meta["seed"] if args.seed is None else args.seed
-    part = config.part(meta["method"])
-    ev = evaluate.evaluate(result.task, result.policy, jax.random.PRNGKey(seed), rollouts,
-                           backend=part.backend, smooth_noise=part.smooth_noise, noise=config.eval_noise)
+    ev = train.evaluate_run(result, args.rollouts, args.seed)
     done, total = result.iterations_done, result.trainer.iterations
     note = f" (checkpoint after {done} of {total} iterations)" if done < total else ""
     if done == total and args.rollouts is None and args.seed is None:

@@ -617,14 +617,22 @@ def _finish(trainer, method, config, seed, out_dir, state, history, start, end, 
     result.iterations_done = max(start, end)
     eval_path = os.path.join(out_dir, "eval.json")
     if evaluate and end == trainer.iterations and (ran or not os.path.exists(eval_path)):
-        cfg = trainer.config.part(method)
-        ev = evaluate_lib.evaluate(trainer.task, result.policy, jax.random.PRNGKey(10_000 + seed),
-                                   config.eval_rollouts, backend=cfg.backend, smooth_noise=cfg.smooth_noise,
-                                   noise=config.eval_noise)
-        write_eval(out_dir, ev)
+        write_eval(out_dir, evaluate_run(result))
         plot_learning_curve(history, os.path.join(out_dir, "learning_curve.png"),
                             f"{trainer.task.name} / {method}")
     return result
+
+
+def evaluate_run(result: methods.RunResult, rollouts: Optional[int] = None, key_seed: Optional[int] = None) -> dict:
+    """Success of a run's final policy in its task's labeled, unlabeled and test-sweep MDPs, as a
+    finished run is evaluated for its eval.json (``evaluate.evaluate``): the method's physics
+    backend and noise settings, the config's noise mode, ``rollouts`` rollouts per MDP (default the
+    config's ``eval_rollouts``), the key PRNGKey(``key_seed``) (default 10_000 + the run's seed)."""
+    config = result.trainer.config
+    part = config.part(result.method)
+    key = jax.random.PRNGKey(10_000 + result.seed if key_seed is None else key_seed)
+    return evaluate_lib.evaluate(result.task, result.policy, key, rollouts or config.eval_rollouts,
+                                 backend=part.backend, smooth_noise=part.smooth_noise, noise=config.eval_noise)
 
 
 def _check_train_args(task_name, method, config, stop_after):

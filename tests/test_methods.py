@@ -140,3 +140,7 @@ def test_demonstrations_from_another_run(task, rl0):
     assert default.counts.shape == val.demos.counts.shape
     with pytest.raises(ValueError, match="train_mdps.*'test'"):
         methods.build(TASK, "s3g", EXP, 0, rl_result=rl0, train_mdps="test")
+    with pytest.raises(ValueError, match="train_mdps: only S3G and regression.*'rl'"):
+        methods.build(TASK, "rl", EXP, 0, train_mdps="labeled")
+    with pytest.raises(ValueError, match="demo_result.*'oracle'"):
+        methods.build(TASK, "oracle", EXP, 0, demo_result=stand_in)

@@ -157,6 +157,13 @@ def build(task_name: str, method: str, config=None, seed: int = 0, rl_result: Op
         config = registry.config(task_name)
     config.validate()
     cfg = _part(config, method, seed)
+    if train_mdps not in ("unlabeled", "labeled"):
+        raise ValueError(f"train_mdps: must be 'unlabeled' or 'labeled' (got {train_mdps!r})")
+    if demo_result is not None and method != "s3g":
+        raise ValueError(f"demo_result: only S3G learns from demonstrations (got method {method!r}); leave it None")
+    if train_mdps != "unlabeled" and method not in ("s3g", "regression"):
+        raise ValueError(f"train_mdps: only S3G and regression train in the MDPs it names (method {method!r} trains in "
+                         f"the {'labeled' if method == 'rl' else 'unlabeled'} MDPs); leave it 'unlabeled'")
     if method in ("rl", "oracle"):
         params = task.labeled() if method == "rl" else task.unlabeled()
         # The oracle alone may measure the true reward in the unlabeled MDPs.
@@ -168,10 +175,6 @@ def build(task_name: str, method: str, config=None, seed: int = 0, rl_result: Op
             init_fn = lambda key: post(algo.init(key))
         return Trainer(method, task, config, seed, algo, cfg.iterations, init_fn, rl_result)
 
-    if train_mdps not in ("unlabeled", "labeled"):
-        raise ValueError(f"train_mdps: must be 'unlabeled' or 'labeled' (got {train_mdps!r})")
-    if demo_result is not None and method != "s3g":
-        raise ValueError(f"demo_result: only S3G learns from demonstrations (got method {method!r}); leave it None")
     finetune = method == "s3g" and config.ioc.train_conv
     if finetune and (task.image_shape is None or cfg.mode != "mdgps"):
         raise ValueError(f"ioc.train_conv: fine-tuning conv features needs an image task with a network policy "
@@ -266,9 +269,11 @@ def check_finite(i: int, metrics: dict) -> None:
 
 
 def run(task_name: str, method: str, config=None, seed: int = 0, rl_result: Optional[RunResult] = None,
-        progress: Optional[Callable[[int, dict], None]] = None) -> RunResult:
-    """Train ``method`` on ``task_name`` for its configured number of iterations."""
-    trainer = build(task_name, method, config, seed, rl_result, progress)
+        progress: Optional[Callable[[int, dict], None]] = None, demo_result: Optional[RunResult] = None,
+        train_mdps: str = "unlabeled") -> RunResult:
+    """Train ``method`` on ``task_name`` for its configured number of iterations (``demo_result``
+    and ``train_mdps``: the diagnostics of ``build``)."""
+    trainer = build(task_name, method, config, seed, rl_result, progress, demo_result, train_mdps)
     state = trainer.init()
     history = []
     for i in range(trainer.iterations):
