@@ -12,6 +12,12 @@ Table 1. It separates two ways S3G can fail: if the reward learner cannot turn d
 the solved task into a reward that the policy optimiser follows, S3G fails here too; if it can,
 what fails in S3G is the reward's transfer from the labeled MDPs.
 
+``--demonstrator rl_original`` keeps S3G's policy in the unlabeled MDPs but draws the
+demonstrations as the original's code did on the vision reacher (reference 2.3): the RL policy's
+successful rollouts in the task's ``original_demos`` split, the 5 labeled MDPs and 10 more, whose
+success (the true reward) it measures. It needs only the RL run. It tells how much of a result
+owes to demonstrations from beyond the labeled MDPs.
+
 ``--mdps labeled`` is the same loop in the labeled MDPs, with the RL policy's demonstrations
 (D_piRL, as S3G draws them) and the policy trained there: a validation run that looks at no
 unlabeled MDP (it needs only the RL run), in which S3G's settings (``--set``, as ``s3g run``
@@ -36,15 +42,27 @@ from s3g_jax.algo import methods
 from s3g_jax.cli import apply_overrides
 
 
-def run_seed(task_name: str, runs: str, seed: int, mdps: str = "unlabeled", overrides=()) -> dict:
+DEMONSTRATORS = ("oracle", "rl_original")
+
+
+def run_seed(task_name: str, runs: str, seed: int, mdps: str = "unlabeled", overrides=(),
+             demonstrator: str = "oracle") -> dict:
+    if demonstrator not in DEMONSTRATORS:
+        raise ValueError(f"demonstrator: one of {', '.join(DEMONSTRATORS)} (got {demonstrator!r})")
+    if mdps != "unlabeled" and demonstrator != "oracle":
+        raise ValueError(f"demonstrator {demonstrator!r}: only with mdps 'unlabeled' (with 'labeled' the "
+                         "demonstrations are always the RL policy's in the labeled MDPs)")
     base = os.path.join(runs, task_name, f"seed{seed}")
-    needed = ("rl", "oracle") if mdps == "unlabeled" else ("rl",)
+    needed = ("rl", "oracle") if mdps == "unlabeled" and demonstrator == "oracle" else ("rl",)
     for m in needed:
         if not os.path.exists(os.path.join(base, m, "eval.json")):
             raise FileNotFoundError(f"{os.path.join(base, m)}: no finished {m} run; run experiments.table1 "
                                     f"--tasks {task_name} --methods {' '.join(needed)} --runs {runs} first")
     rl = train.load_run(os.path.join(base, "rl"))
-    demonstrator = train.load_run(os.path.join(base, "oracle"), rl) if mdps == "unlabeled" else rl
+    if demonstrator == "rl_original":
+        demo_run = methods.policy_in(rl, rl.task.split("original_demos"), "rl")
+    else:
+        demo_run = train.load_run(os.path.join(base, "oracle"), rl) if mdps == "unlabeled" else rl
     config = apply_overrides(rl.trainer.config, overrides)
 
     def progress(i, m):
@@ -53,13 +71,14 @@ def run_seed(task_name: str, runs: str, seed: int, mdps: str = "unlabeled", over
 
     t0 = time.perf_counter()
     result = methods.run(task_name, "s3g", config, seed, rl_result=rl, progress=progress,
-                         demo_result=demonstrator if mdps == "unlabeled" else None, train_mdps=mdps)
+                         demo_result=demo_run if mdps == "unlabeled" else None, train_mdps=mdps)
     seconds = time.perf_counter() - t0
     lists = lambda d: {k: np.asarray(v).tolist() for k, v in d.items() if k != "method"}
     return {"task": task_name, "seed": seed, "mdps": mdps, "overrides": list(overrides),
-            "demonstrator": demonstrator.method, "seconds": seconds,
+            "demonstrator": demonstrator if mdps == "unlabeled" else "rl", "seconds": seconds,
             "num_demos": int(np.asarray(result.trainer.algo.demos.valid).sum()),
-            "gcl": lists(train.evaluate_run(result)), "demonstrator_eval": lists(train.evaluate_run(demonstrator)),
+            "demo_mdps": int(np.asarray(result.trainer.algo.demos.counts).shape[0]),
+            "gcl": lists(train.evaluate_run(result)), "demonstrator_eval": lists(train.evaluate_run(demo_run)),
             "history": [lists(h) for h in result.history]}
 
 
@@ -70,6 +89,9 @@ def main(argv=None) -> None:
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     p.add_argument("--mdps", choices=("unlabeled", "labeled"), default="unlabeled",
                    help="unlabeled: the oracle's demonstrations there; labeled: the RL policy's (a validation run)")
+    p.add_argument("--demonstrator", choices=DEMONSTRATORS, default="oracle",
+                   help="with --mdps unlabeled: the oracle's demonstrations there (default), or rl_original: the RL "
+                        "policy's in the task's original_demos split, as the original drew them")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="a config override, as for s3g run")
     p.add_argument("--tag", default="", help="a name for this setting in the output files")
     p.add_argument("--out", default=None, help="directory for the per-seed JSON (default: RUNS/gcl_check)")
@@ -81,16 +103,20 @@ def main(argv=None) -> None:
     os.makedirs(out, exist_ok=True)
     rows = []
     for s in args.seeds:
-        r = run_seed(args.task, args.runs, s, args.mdps, args.set)
-        name = "_".join([args.task, args.mdps] + ([args.tag] if args.tag else []) + [f"seed{s}"])
+        r = run_seed(args.task, args.runs, s, args.mdps, args.set, args.demonstrator)
+        source = [] if args.demonstrator == "oracle" else [args.demonstrator]
+        name = "_".join([args.task, args.mdps] + source + ([args.tag] if args.tag else []) + [f"seed{s}"])
         with open(os.path.join(out, name + ".json"), "w") as f:
             json.dump(r, f)
         last = r["history"][-1]
         rows.append((s, 100 * np.mean(r["demonstrator_eval"][args.mdps]), 100 * np.mean(r["gcl"][args.mdps]),
                      100 * np.mean(last["success"]), 100 * np.mean(r["gcl"]["test"]),
                      100 * np.mean(r["demonstrator_eval"]["test"]), r["num_demos"], r["seconds"]))
-    who = "the oracle's" if args.mdps == "unlabeled" else "the RL policy's"
-    print(f"\n{args.task}: guided cost learning in the {args.mdps} MDPs from {who} demonstrations there"
+    who = {"oracle": "the oracle's demonstrations there",
+           "rl_original": "the RL policy's demonstrations in the original's demonstration MDPs"}[args.demonstrator]
+    if args.mdps == "labeled":
+        who = "the RL policy's demonstrations there"
+    print(f"\n{args.task}: guided cost learning in the {args.mdps} MDPs from {who}"
           + (f" ({', '.join(args.set)})" if args.set else ""))
     print(f"seed | demonstrator, {args.mdps} | GCL, {args.mdps} | GCL samples (last iteration) | GCL test | "
           "demonstrator test | demos | s")

@@ -156,3 +156,15 @@ def test_fixed_dims_stay_constant(name):
     free = [i for i in range(task.dX) if i not in fixed]
     moved = np.max(np.abs(xs[:, :, free] - x0[None, :, free]), axis=(0, 1))
     assert np.all(moved > 1e-6), f"{name}: dims {np.asarray(free)[moved <= 1e-6]} never move: declare them fixed"
+
+
+def test_named_split_and_unknown_split():
+    task = envs.make("reacher_vision")
+    demos = task.split("original_demos")["target"]
+    task.check_params(task.split("original_demos"))
+    assert demos.shape == (15, 2) and float(jnp.max(jnp.linalg.norm(demos, axis=1))) <= 0.2 + 1e-6
+    # the labeled targets are among the original's demonstration MDPs
+    labeled = {tuple(np.round(np.asarray(r), 4)) for r in task.labeled()["target"]}
+    assert labeled <= {tuple(np.round(np.asarray(r), 4)) for r in demos}
+    with pytest.raises(ValueError, match="no split 'nope'.*labeled, unlabeled, test"):
+        task.split("nope")

@@ -7,6 +7,7 @@ The parts' configs are test_mdgps's and test_s3g's, so the compiled iterations a
 import dataclasses
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -118,10 +119,10 @@ def test_demonstrations_from_another_run(task, rl0):
     demonstrations are that run's rollouts in that run's MDPs. Here the RL network run in the
     unlabeled MDPs stands in for an oracle run: its demos must be the rollouts of that policy in
     the six unlabeled arms, drawn with the key the default demos use, not those of the labeled arms."""
-    cfg = methods._part(EXP, "oracle", 0)
-    algo_u = mdgps.MDGPS(task, task.unlabeled(), cfg, labeled=True)
-    stand_in = methods.RunResult("oracle", task, 0, methods.Trainer("oracle", task, EXP, 0, algo_u, cfg.iterations,
-                                                                    algo_u.init), rl0.state, [])
+    stand_in = methods.policy_in(rl0, task.unlabeled(), "oracle")
+    algo_u = stand_in.trainer.algo
+    assert stand_in.method == "oracle" and algo_u.M == task.unlabeled()["density"].shape[0]
+    np.testing.assert_array_equal(algo_u.params["density"], task.unlabeled()["density"])
     trainer = methods.build(TASK, "s3g", EXP, 0, rl_result=rl0, demo_result=stand_in)
     got = trainer.algo.demos
     M = task.unlabeled()["density"].shape[0]
@@ -144,3 +145,17 @@ def test_demonstrations_from_another_run(task, rl0):
         methods.build(TASK, "rl", EXP, 0, train_mdps="labeled")
     with pytest.raises(ValueError, match="demo_result.*'oracle'"):
         methods.build(TASK, "oracle", EXP, 0, demo_result=stand_in)
+    with pytest.raises(ValueError, match="density"):
+        methods.policy_in(rl0, {"density": jnp.array([-1.0])})
+
+
+def test_gcl_check_refuses_bad_arguments(tmp_path):
+    """The diagnostic's argument checks come before any run is read or trained."""
+    from experiments import gcl_check
+
+    with pytest.raises(ValueError, match="demonstrator: one of oracle, rl_original"):
+        gcl_check.run_seed(TASK, str(tmp_path), 0, demonstrator="expert")
+    with pytest.raises(ValueError, match="only with mdps 'unlabeled'"):
+        gcl_check.run_seed(TASK, str(tmp_path), 0, mdps="labeled", demonstrator="rl_original")
+    with pytest.raises(FileNotFoundError, match="no finished rl run.*--methods rl "):
+        gcl_check.run_seed(TASK, str(tmp_path), 0, demonstrator="rl_original")

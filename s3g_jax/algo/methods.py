@@ -86,6 +86,24 @@ class RunResult:
         return self.trainer.final_policy(self.state)
 
 
+def policy_in(result: RunResult, params, method: Optional[str] = None) -> RunResult:
+    """``result``'s final policy placed in the MDPs ``params`` (leading axis M): a ``RunResult`` whose
+    trainer samples those MDPs (with the true reward: a demonstrator, for ``build``'s
+    ``demo_result``). Only network policies carry over (the LG controllers of trajectory-only
+    mode belong to their own MDPs); ``method`` names the result (default: ``result``'s)."""
+    algo = result.trainer.algo
+    if not isinstance(algo, mdgps.MDGPS) or not algo.uses_net:
+        raise ValueError(f"policy_in: needs a network policy trained by MDGPS (the {result.method} run on "
+                         f"{result.task.name} has {'LG controllers' if isinstance(algo, mdgps.MDGPS) else 'an S3G state'}); "
+                         "use an MDGPS run in mode 'mdgps'")
+    result.task.check_params(params)
+    method = method or result.method
+    moved = mdgps.MDGPS(result.task, params, algo.config, labeled=True)
+    trainer = Trainer(method, result.task, result.trainer.config, result.seed, moved, result.trainer.iterations,
+                      moved.init, result.trainer.rl)
+    return RunResult(method, result.task, result.seed, trainer, result.state, [])
+
+
 def _check_method(method: str) -> None:
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")

@@ -59,7 +59,8 @@ class Task:
       T: horizon (control steps per episode).
       substeps: simulator steps per control step (each of ``timestep`` seconds).
       qpos0, qvel0: the (deterministic) initial state.
-      splits: {"labeled", "unlabeled", "test"} -> parameter dicts with a leading M axis.
+      splits: {"labeled", "unlabeled", "test"} -> parameter dicts with a leading M axis; a
+        task may add named splits of its own (``split``), e.g. the MDPs a diagnostic uses.
       param_bounds: name -> (low, high) of the family; values outside raise.
       param_fields: (base fields dict, params of one MDP) -> dict of changed model
         fields. Base fields are ``jnp`` arrays of the base model.
@@ -184,6 +185,13 @@ class Task:
     def test_sweep(self) -> Params:
         """Parameters of the evaluation sweep (a superset of labeled and unlabeled)."""
         return self._split("test")
+
+    def split(self, which: str) -> Params:
+        """Parameters of the named split, leading axis M (``labeled``, ``unlabeled``, ``test`` or one
+        of the task's own). Raises ValueError naming the splits the task has."""
+        if which not in self.splits:
+            raise ValueError(f"task {self.name!r} has no split {which!r}; its splits: {', '.join(self.splits)}")
+        return self._split(which)
 
     def _split(self, which: str) -> Params:
         return {k: jnp.asarray(v, jnp.float32) for k, v in self.splits[which].items()}

@@ -196,6 +196,14 @@ VISION_LABELED = [(0.2, 0.0), (0.14, 0.14), (0.14, -0.14), (0.1, 0.1), (0.1, -0.
 VISION_UNLABELED = [(0.0, 0.1), (0.0, -0.1), (0.09, 0.18), (0.09, -0.18), (0.2, 0.0),
                     (0.1, -0.1), (0.1, 0.1), (0.05, 0.15), (0.1, 0.0), (0.05, -0.15),
                     (-0.05, 0.1), (0.18, -0.08), (0.18, 0.08)]
+# The original's S3G drew its demonstrations (the RL policy's successful rollouts) in 15 MDPs
+# (reference 2.3): the 5 labeled ones and 10 more, so beyond the paper's "labeled MDPs only". Those
+# 10, mapped as the labeled ones were (the three beyond reach pulled in to radius 0.198 on the same
+# bearing; (0.15, +-0.15) then coincide with labeled targets): the split "original_demos", used only by
+# the diagnostic experiments/gcl_check.py (--demonstrator rl_original), never by a Table 1 method.
+VISION_ORIGINAL_DEMOS = VISION_LABELED + [(0.177, -0.089), (0.177, 0.089), (0.14, -0.14), (0.15, -0.05),
+                                          (0.15, 0.05), (0.14, 0.14), (0.0, 0.0), (0.05, 0.05), (0.05, -0.05),
+                                          (0.05, 0.0)]
 _EXTRA = [(-0.05, -0.1), (0.15, 0.0), (0.0, 0.15), (0.0, -0.15), (0.12, 0.04), (0.12, -0.04)]
 VISION_TEST = sorted(set(VISION_LABELED) | set(VISION_UNLABELED) | set(_EXTRA))
 IMAGE_SHAPE = (64, 80)
@@ -229,6 +237,7 @@ def make_reacher_vision(tuned: bool = True) -> Task:
             "labeled": {"target": np.array(VISION_LABELED)},
             "unlabeled": {"target": np.array(VISION_UNLABELED)},
             "test": {"target": np.array(VISION_TEST)},
+            "original_demos": {"target": np.array(VISION_ORIGINAL_DEMOS)},
         },
         param_bounds={"target": (-0.21, 0.21)},
         param_fields=param_fields,
