@@ -18,6 +18,11 @@ successful rollouts in the task's ``original_demos`` split, the 5 labeled MDPs a
 success (the true reward) it measures. It needs only the RL run. It tells how much of a result
 owes to demonstrations from beyond the labeled MDPs.
 
+``--mdps labeled --hold-out I`` validates the reward's transfer without an unlabeled MDP: the
+demonstrations come from the labeled MDPs except the I-th (``I`` may be repeated), the policy
+trains in all of them, and the held-out MDPs' success tells whether the learned reward carries
+over to an MDP it saw no demonstration in, as S3G's must.
+
 ``--mdps labeled`` is the same loop in the labeled MDPs, with the RL policy's demonstrations
 (D_piRL, as S3G draws them) and the policy trained there: a validation run that looks at no
 unlabeled MDP (it needs only the RL run), in which S3G's settings (``--set``, as ``s3g run``
@@ -46,12 +51,15 @@ DEMONSTRATORS = ("oracle", "rl_original")
 
 
 def run_seed(task_name: str, runs: str, seed: int, mdps: str = "unlabeled", overrides=(),
-             demonstrator: str = "oracle") -> dict:
+             demonstrator: str = "oracle", hold_out=()) -> dict:
     if demonstrator not in DEMONSTRATORS:
         raise ValueError(f"demonstrator: one of {', '.join(DEMONSTRATORS)} (got {demonstrator!r})")
     if mdps != "unlabeled" and demonstrator != "oracle":
         raise ValueError(f"demonstrator {demonstrator!r}: only with mdps 'unlabeled' (with 'labeled' the "
                          "demonstrations are always the RL policy's in the labeled MDPs)")
+    hold_out = sorted({int(i) for i in hold_out})
+    if hold_out and mdps != "labeled":
+        raise ValueError("hold_out: only with mdps 'labeled' (the held-out labeled MDPs stand in for unlabeled ones)")
     base = os.path.join(runs, task_name, f"seed{seed}")
     needed = ("rl", "oracle") if mdps == "unlabeled" and demonstrator == "oracle" else ("rl",)
     for m in needed:
@@ -61,6 +69,14 @@ def run_seed(task_name: str, runs: str, seed: int, mdps: str = "unlabeled", over
     rl = train.load_run(os.path.join(base, "rl"))
     if demonstrator == "rl_original":
         demo_run = methods.policy_in(rl, rl.task.split("original_demos"), "rl")
+    elif hold_out:
+        labeled = rl.task.labeled()
+        m = int(np.asarray(next(iter(labeled.values()))).shape[0])
+        if hold_out[0] < 0 or hold_out[-1] >= m or len(hold_out) == m:
+            raise ValueError(f"hold_out {hold_out}: indices of {task_name}'s {m} labeled MDPs (0..{m - 1}), "
+                             "at least one kept for the demonstrations")
+        keep = np.array([i for i in range(m) if i not in hold_out])
+        demo_run = methods.policy_in(rl, {k: v[keep] for k, v in labeled.items()}, "rl")
     else:
         demo_run = train.load_run(os.path.join(base, "oracle"), rl) if mdps == "unlabeled" else rl
     config = apply_overrides(rl.trainer.config, overrides)
@@ -71,11 +87,11 @@ def run_seed(task_name: str, runs: str, seed: int, mdps: str = "unlabeled", over
 
     t0 = time.perf_counter()
     result = methods.run(task_name, "s3g", config, seed, rl_result=rl, progress=progress,
-                         demo_result=demo_run if mdps == "unlabeled" else None, train_mdps=mdps)
+                         demo_result=demo_run if mdps == "unlabeled" or hold_out else None, train_mdps=mdps)
     seconds = time.perf_counter() - t0
     lists = lambda d: {k: np.asarray(v).tolist() for k, v in d.items() if k != "method"}
     return {"task": task_name, "seed": seed, "mdps": mdps, "overrides": list(overrides),
-            "demonstrator": demonstrator if mdps == "unlabeled" else "rl", "seconds": seconds,
+            "demonstrator": demonstrator if mdps == "unlabeled" else "rl", "hold_out": hold_out, "seconds": seconds,
             "num_demos": int(np.asarray(result.trainer.algo.demos.valid).sum()),
             "demo_mdps": int(np.asarray(result.trainer.algo.demos.counts).shape[0]),
             "gcl": lists(train.evaluate_run(result)), "demonstrator_eval": lists(train.evaluate_run(demo_run)),
@@ -92,6 +108,9 @@ def main(argv=None) -> None:
     p.add_argument("--demonstrator", choices=DEMONSTRATORS, default="oracle",
                    help="with --mdps unlabeled: the oracle's demonstrations there (default), or rl_original: the RL "
                         "policy's in the task's original_demos split, as the original drew them")
+    p.add_argument("--hold-out", type=int, action="append", default=[], metavar="I",
+                   help="with --mdps labeled: no demonstrations in the I-th labeled MDP (repeatable); its success "
+                        "measures the reward's transfer")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="a config override, as for s3g run")
     p.add_argument("--tag", default="", help="a name for this setting in the output files")
     p.add_argument("--out", default=None, help="directory for the per-seed JSON (default: RUNS/gcl_check)")
@@ -103,25 +122,29 @@ def main(argv=None) -> None:
     os.makedirs(out, exist_ok=True)
     rows = []
     for s in args.seeds:
-        r = run_seed(args.task, args.runs, s, args.mdps, args.set, args.demonstrator)
+        r = run_seed(args.task, args.runs, s, args.mdps, args.set, args.demonstrator, args.hold_out)
         source = [] if args.demonstrator == "oracle" else [args.demonstrator]
+        source += [f"holdout{'-'.join(str(i) for i in r['hold_out'])}"] if r["hold_out"] else []
         name = "_".join([args.task, args.mdps] + source + ([args.tag] if args.tag else []) + [f"seed{s}"])
         with open(os.path.join(out, name + ".json"), "w") as f:
             json.dump(r, f)
         last = r["history"][-1]
+        held = r["hold_out"]
         rows.append((s, 100 * np.mean(r["demonstrator_eval"][args.mdps]), 100 * np.mean(r["gcl"][args.mdps]),
+                     100 * np.mean(np.asarray(r["gcl"][args.mdps])[held]) if held else float("nan"),
                      100 * np.mean(last["success"]), 100 * np.mean(r["gcl"]["test"]),
                      100 * np.mean(r["demonstrator_eval"]["test"]), r["num_demos"], r["seconds"]))
     who = {"oracle": "the oracle's demonstrations there",
            "rl_original": "the RL policy's demonstrations in the original's demonstration MDPs"}[args.demonstrator]
     if args.mdps == "labeled":
-        who = "the RL policy's demonstrations there"
+        who = "the RL policy's demonstrations there" + (
+            f", none in the held-out MDPs {sorted(set(args.hold_out))}" if args.hold_out else "")
     print(f"\n{args.task}: guided cost learning in the {args.mdps} MDPs from {who}"
           + (f" ({', '.join(args.set)})" if args.set else ""))
-    print(f"seed | demonstrator, {args.mdps} | GCL, {args.mdps} | GCL samples (last iteration) | GCL test | "
-          "demonstrator test | demos | s")
+    print(f"seed | demonstrator, {args.mdps} | GCL, {args.mdps} | GCL, held out | GCL samples (last iteration) | "
+          "GCL test | demonstrator test | demos | s")
     for row in rows:
-        print("%4d | %20.0f%% | %13.0f%% | %27.0f%% | %7.0f%% | %16.0f%% | %5d | %.0f" % row)
+        print("%4d | %20.0f%% | %13.0f%% | %12.0f%% | %27.0f%% | %7.0f%% | %16.0f%% | %5d | %.0f" % row)
 
 
 if __name__ == "__main__":

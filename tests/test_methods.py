@@ -159,3 +159,5 @@ def test_gcl_check_refuses_bad_arguments(tmp_path):
         gcl_check.run_seed(TASK, str(tmp_path), 0, mdps="labeled", demonstrator="rl_original")
     with pytest.raises(FileNotFoundError, match="no finished rl run.*--methods rl "):
         gcl_check.run_seed(TASK, str(tmp_path), 0, demonstrator="rl_original")
+    with pytest.raises(ValueError, match="hold_out: only with mdps 'labeled'"):
+        gcl_check.run_seed(TASK, str(tmp_path), 0, hold_out=[0])
