@@ -53,6 +53,9 @@ VARIANTS = {"s3g_uniform": ("s3g", _with_ioc(importance_weights="uniform")),
             "s3g_margin01": ("s3g", _with_ioc(mono_margin=0.1)),
             "s3g_margin001": ("s3g", _with_ioc(mono_margin=0.01)),
             "s3g_margin001_uniform": ("s3g", _with_ioc(mono_margin=0.01, importance_weights="uniform")),
+            # the learned cost's features linear in the observation (no hidden layer: the cost a
+            # quadratic form of [state, image features]), against the original's two ReLU layers of 42
+            "s3g_linear_cost": ("s3g", _with_ioc(hidden=())),
             # the C-step's dual variable capped at the original's 1.0 (its mass-reacher S3G setting,
             # under which the learned cost of order 1e5 leaves the KL bound without effect)
             "s3g_eta_cap1": ("s3g", lambda c: dataclasses.replace(c, s3g=dataclasses.replace(c.s3g, max_eta=1.0)))}
@@ -64,7 +67,8 @@ NAMES = {"rl": "RL policy", "regression": "reward regression", "s3g": "S3G", "or
          "s3g_reward_every": "S3G, reward updated in every iteration",
          "s3g_margin01": "S3G, monotonic margin 0.1", "s3g_margin001": "S3G, monotonic margin 0.01",
          "s3g_margin001_uniform": "S3G, monotonic margin 0.01, uniform weights",
-         "s3g_eta_cap1": "S3G, C-step eta <= 1 (the original's)"}
+         "s3g_eta_cap1": "S3G, C-step eta <= 1 (the original's)",
+         "s3g_linear_cost": "S3G, linear cost features"}
 
 
 def _columns(present):
