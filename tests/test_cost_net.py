@@ -146,9 +146,10 @@ def _np_quadratic(p, o):
 def test_parameter_gradients_match_finite_differences_for_any_widths():
     # The cost is evaluated with hidden widths zero-padded to whole SIMD widths and A folded
     # into the last layer; value and parameter gradient must equal the plain formula for
-    # widths that need padding (42, 20, 5) and one that does not (48).
+    # widths that need padding (42, 20, 5), one that does not (48) and none at all.
     rng = np.random.default_rng(11)
-    for hidden, feat_dim in [((42, 42), 42), ((48, 20), 7), ((5,), 3)]:
+    # () : no hidden layer, phi linear in o (the ablation s3g_linear_cost)
+    for hidden, feat_dim in [((42, 42), 42), ((48, 20), 7), ((5,), 3), ((), 6)]:
         mod = C.CostNet(wu=WU, hidden=hidden, feature_dim=feat_dim, init_std=0.4)
         params = jax.jit(mod.init)(jax.random.key(1), jnp.zeros(dO), jnp.zeros(dU))
         params = jax.tree.map(lambda a: a + 0.3 * jnp.asarray(rng.normal(size=a.shape), jnp.float32), params)
