@@ -269,7 +269,7 @@ def cmd_render(args):
             raise UsageError(f"--output {e}") from None
     result = train.load_run(args.dir)
     task = result.task
-    M = envs.num_mdps(task._split(args.split))
+    M = envs.num_mdps(task.split(args.split))
     if not 0 <= args.mdp < M:
         raise UsageError(f"--mdp {args.mdp}: the {args.split} split of {task.name} has {M} MDPs (0..{M - 1})")
     if args.images:
@@ -302,10 +302,10 @@ def cmd_envs(args):
         task = envs.make(name)
         print(f"{name}: {task.description}")
         print(f"  T={task.T} dX={task.dX} dU={task.dU} dO={task.dO} dt={task.dt:g}s")
-        for split in ("labeled", "unlabeled", "test"):
-            p = task._split(split)
+        for split in task.splits:  # labeled, unlabeled, test, then any of the task's own
+            p = task.split(split)
             k, v = next(iter(p.items()))
-            print(f"  {split:9s} {k}: {np.asarray(v).round(4).tolist()}")
+            print(f"  {split:9s} {k}: {np.asarray(v, np.float64).round(4).tolist()}")
         if args.rollout:
             p = task.labeled()
             M = envs.num_mdps(p)

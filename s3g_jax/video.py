@@ -108,7 +108,7 @@ def ensure_gl() -> None:
 # ---------------------------------------------------------------------- native replay
 def mdp_params(task, split: str, mdp: int):
     """The parameters of MDP ``mdp`` of ``split`` with a leading axis of 1."""
-    params = task._split(split)
+    params = task.split(split)
     M = num_mdps(params)
     if not 0 <= mdp < M:
         raise ValueError(f"mdp {mdp} out of range: the {split} split of {task.name!r} has {M} MDPs")
@@ -285,7 +285,7 @@ def observation_images(task, split: str = "test") -> np.ndarray:
     """The t = 0 camera image the policy sees in every MDP of ``split``: [M, H, W, 3] uint8."""
     if task.image_shape is None:
         raise ValueError(f"task {task.name!r} has no camera observation")
-    params = task._split(split)
+    params = task.split(split)
     key = jax.random.PRNGKey(0)
     return np.asarray(jax.jit(jax.vmap(lambda p: task.reset(p, key).image))(params))
 
