@@ -42,7 +42,7 @@ import time
 
 import numpy as np
 
-from s3g_jax import train
+from s3g_jax import envs, train
 from s3g_jax.algo import methods
 from s3g_jax.cli import apply_overrides
 
@@ -71,7 +71,7 @@ def run_seed(task_name: str, runs: str, seed: int, mdps: str = "unlabeled", over
         demo_run = methods.policy_in(rl, rl.task.split("original_demos"), "rl")
     elif hold_out:
         labeled = rl.task.labeled()
-        m = int(np.asarray(next(iter(labeled.values()))).shape[0])
+        m = envs.num_mdps(labeled)
         if hold_out[0] < 0 or hold_out[-1] >= m or len(hold_out) == m:
             raise ValueError(f"hold_out {hold_out}: indices of {task_name}'s {m} labeled MDPs (0..{m - 1}), "
                              "at least one kept for the demonstrations")

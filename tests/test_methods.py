@@ -14,7 +14,7 @@ import pytest
 import experiments
 import s3g_jax.envs as envs
 from s3g_jax import evaluate
-from s3g_jax.algo import mdgps, methods, s3g
+from s3g_jax.algo import methods, s3g
 from s3g_jax.types import NetworkPolicy
 from test_mdgps import RL_CFG, rl_run
 from test_s3g import IOC_CFG, NUM_DEMOS, S3G_CFG
